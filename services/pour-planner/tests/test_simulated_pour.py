@@ -37,4 +37,5 @@ def test_coarse_bottle_pour_conserves_liquid_and_pours(tmp_path):
     assert rec["engine"].startswith("pysplishsplash")
     assert rec["curve_t_s"] == sorted(rec["curve_t_s"]) and len(rec["curve_t_s"]) == len(rec["curve_received_ml"])
     assert rec["curve_received_ml"][-1] == pytest.approx(rec["received_ml"])
-    assert rec["simulated_s"] > 2 * 50 / 30 + 1.0
+    # counting may end during the rotation back, never before it began (settle + ramp up + hold)
+    assert rec["simulated_s"] > spec.settle_s + 50 / 30 + 1.0

@@ -92,7 +92,7 @@ def leave_one_out(sl: PoolSlice) -> tuple[np.ndarray, np.ndarray]:
                         sl.particle_volume_ml, [sl.rows[k] for k in np.nonzero(keep)[0]])
         m = PairModel(sub)
         x = np.array([[sl.start_ml[i], sl.angle_deg[i], sl.hold_s[i]]])
-        pred[i] = float(np.clip(m.received(x), 0, sl.start_ml[i])[0])
+        pred[i] = float(m.predict_rows(x)[0][0])
     return sl.received_ml.copy(), pred
 
 

@@ -16,6 +16,7 @@ from labpour.core.contracts.planner import (
     ContainerEntry,
     ContainersResponse,
     CoveredRange,
+    CurvePoint,
     PlannablePair,
     PlanPourRequest,
     PlanPourResponse,
@@ -40,7 +41,22 @@ def grip_for(container: str) -> GripGeometry:
     return GripGeometry(lever, angle)
 
 
-def build_response(req: PlanPourRequest, plan: Plan, settings: PlannerSettings, pool_hash: str) -> PlanPourResponse:
+MAX_CURVE_POINTS = 100
+
+
+def received_curve(pool: Pool, row: int | None) -> tuple[list[CurvePoint], dict[str, float] | None]:
+    curve = pool.curve(row) if row is not None else None
+    if curve is None or row is None:
+        return [], None
+    t, v = curve
+    keep = np.unique(np.linspace(0, len(t) - 1, min(len(t), MAX_CURVE_POINTS)).round().astype(int))
+    r = pool.rows[row]
+    source = {"start_volume_ml": float(r["start_volume_ml"]), "stop_angle_deg": float(r["stop_angle_deg"]),
+              "hold_s": float(r["hold_s"])}
+    return [CurvePoint(t_s=round(float(t[i]), 4), received_ml=round(float(v[i]), 3)) for i in keep], source
+
+
+def build_response(req: PlanPourRequest, plan: Plan, settings: PlannerSettings, pool: Pool) -> PlanPourResponse:
     pose = np.asarray(req.start_tcp_pose or settings.start_tcp_pose, dtype=np.float64)
     profile = PourProfile(math.radians(plan.angular_speed_deg_s), math.radians(plan.stop_angle_deg), plan.hold_s)
     direction = np.asarray(settings.pour_direction, dtype=np.float64)
@@ -52,6 +68,7 @@ def build_response(req: PlanPourRequest, plan: Plan, settings: PlannerSettings, 
                                 rotation_axis=path.rotation_axis.tolist(),
                                 angular_speed_deg_s=plan.angular_speed_deg_s, stop_angle_deg=plan.stop_angle_deg,
                                 hold_s=plan.hold_s, duration_s=profile.duration_s, waypoints=waypoints)
+    curve, curve_pour = received_curve(pool, plan.pool_row)
     return PlanPourResponse(
         container=req.container, receiver=req.receiver, method=req.method, start_volume_ml=req.start_volume_ml,
         target_volume_ml=req.target_volume_ml, stop_angle_deg=plan.stop_angle_deg, stop_time_s=plan.hold_s,
@@ -60,7 +77,8 @@ def build_response(req: PlanPourRequest, plan: Plan, settings: PlannerSettings, 
         uncertainty=PredictionInterval(received_low_ml=plan.received_low_ml, received_high_ml=plan.received_high_ml,
                                        std_ml=plan.std_ml, neighbours=plan.neighbours),
         near_pool_edge=plan.near_edge, warnings=plan.warnings, trajectory=trajectory,
-        urscript=urscript_program(path), pool_hash=pool_hash, simulated_start_volume_ml=plan.simulated_start_ml)
+        urscript=urscript_program(path), pool_hash=pool.digest, simulated_start_volume_ml=plan.simulated_start_ml,
+        received_curve=curve, curve_pour=curve_pour)
 
 
 def _check_request(req: PlanPourRequest) -> None:
@@ -109,7 +127,7 @@ def create_app(settings: PlannerSettings | None = None) -> FastAPI:
         except PlanningError as exc:
             raise ProblemError(422, exc.detail, field=exc.field, **({"valid": exc.valid} if exc.valid else {})) from None
         request.app.state.plans_total.labels(req.method).inc()
-        return build_response(req, plan, settings, p.pool.digest)
+        return build_response(req, plan, settings, p.pool)
 
     @router.get("/containers", response_model=ContainersResponse, summary="What can be planned, and the covered ranges")
     def containers() -> ContainersResponse:

@@ -67,9 +67,12 @@ class PairModel:
         self.box = Box(x.min(axis=0), x.max(axis=0))
         static = StaticPour(sl.container, float(self.box.high[1]))
         scale = max(1.0, float(self.box.high[0]))
-        self.received = MonotoneSurface(self.box, static, scale).fit(x, sl.received_ml)
+        # What leaves the container and what misses the receiver each grow with every input; the received volume
+        # does not (a steeper or longer pour throws the stream past a narrow opening), so it is their difference.
+        self.poured = MonotoneSurface(self.box, static, scale).fit(x, sl.received_ml + sl.spilled_ml)
         self.spill = MonotoneSurface(self.box, static, scale).fit(x, sl.spilled_ml)
-        self.residual = sl.received_ml - self.received(x)
+        recv_fit, _ = self.predict_rows(x)
+        self.residual = sl.received_ml - recv_fit
         self.speed = float(np.median(sl.speed_deg_s))
 
     @property
@@ -80,11 +83,22 @@ class PairModel:
         r = self.sl.ranges()
         return {k: [round(v[0], 3), round(v[1], 3)] for k, v in r.items()}
 
+    def predict_rows(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(received, spilled) mL at rows of (start volume, stop angle, hold)."""
+        start = x[:, 0]
+        poured = np.clip(self.poured(x), 0.0, start)
+        spill = np.clip(self.spill(x), 0.0, poured)
+        return poured - spill, spill
+
     def predict(self, start: float, angle: FloatArray, hold: FloatArray) -> tuple[FloatArray, FloatArray]:
         x = np.column_stack([np.full(np.size(angle), start), np.ravel(angle), np.ravel(hold)])
-        recv = np.clip(self.received(x), 0.0, start)
-        spill = np.clip(self.spill(x), 0.0, start)
-        return recv, spill
+        return self.predict_rows(x)
+
+    def nearest_row(self, start: float, angle: float, hold: float) -> int:
+        """Pool row of the simulated pour nearest to a plan (in the unit cube of the covered ranges)."""
+        u = self.box.unit(np.array([start, angle, hold]))[0]
+        d = np.linalg.norm(self.box.unit(self.sl.inputs) - u, axis=1)
+        return self.sl.rows[int(np.argmin(d))]
 
     def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float]:
         """(count, residual std, distance of the nearest) of the pool pours nearest to a plan."""
@@ -121,7 +135,8 @@ class PairModel:
         if abs(recv - target) > max(2.0, 2 * std):
             warnings.append(f"the closest plan found delivers {recv:.1f} mL, not {target:g} mL")
         return Plan(method, start, target, float(angle), float(hold), self.speed, float(recv), float(spill),
-                    float(cost), max(0.0, recv - 2 * std), recv + 2 * std, std, k, sim_start, near, warnings, row)
+                    float(cost), max(0.0, recv - 2 * std), recv + 2 * std, std, k, sim_start, near, warnings,
+                    row if row is not None else self.nearest_row(start, angle, hold))
 
     def plan_surface(self, start: float, target: float, max_spill: float | None) -> Plan:
         self.check_start(start)

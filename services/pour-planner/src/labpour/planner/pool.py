@@ -55,6 +55,17 @@ class Pool:
     manifest: dict[str, Any]
     digest: str
     source: str
+    _curves: dict[str, FloatArray] | None = field(default=None, repr=False)
+
+    def curve(self, row: int) -> tuple[FloatArray, FloatArray] | None:
+        """(time from the start of the rotation s, received mL) of one simulated pour, if the pool ships curves."""
+        if self._curves is None:
+            path = Path(self.source) / "curves.npz"
+            self._curves = dict(np.load(path)) if path.exists() else {}
+        t, v = self._curves.get(f"t_{row}"), self._curves.get(f"received_{row}")
+        if t is None or v is None:
+            return None
+        return t.astype(np.float64), v.astype(np.float64)
 
     @classmethod
     def load(cls, folder: Path) -> Pool:

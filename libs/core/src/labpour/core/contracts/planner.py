@@ -55,6 +55,11 @@ class PredictionInterval(BaseModel):
     neighbours: int = Field(description="Number of pool simulations the estimate rests on.")
 
 
+class CurvePoint(BaseModel):
+    t_s: float = Field(description="Time from the start of the rotation (s).")
+    received_ml: float
+
+
 class PlanPourResponse(BaseModel):
     container: str
     receiver: str
@@ -75,6 +80,11 @@ class PlanPourResponse(BaseModel):
     pool_hash: str
     simulated_start_volume_ml: float | None = Field(
         None, description="Start volume of the simulation the plan rests on (lookup: the chosen row's).")
+    received_curve: list[CurvePoint] = Field(
+        [], description="Received volume over time of the simulated pour nearest to this plan (lookup: the chosen "
+                        "row's); its parameters are in curve_pour.")
+    curve_pour: dict[str, float] | None = Field(
+        None, description="start_volume_ml, stop_angle_deg and hold_s of the simulated pour the curve comes from.")
 
 
 class CoveredRange(BaseModel):

@@ -96,7 +96,7 @@ def build_scene(spec: PourSpec, workdir: Path) -> tuple[dict[str, Any], Any, np.
             "numberOfStepsPerRenderUpdate": 1, "enableZSort": False, "enablePartioExport": False, "enableVTKExport": False,
             "enableRigidBodyExport": False, "enableStateExport": False,
         },
-        "Materials": [{"id": "Fluid", "viscosityMethod": 1, "viscosity": spec.viscosity}],
+        "Materials": [{"id": "Fluid", "viscosityMethod": spec.viscosity_method, "viscosity": spec.viscosity}],
         "RigidBodies": [
             {"geometryFile": str(workdir / "pourer.obj"), "translation": t0.tolist(), "rotationAxis": [0, 1, 0],
              "rotationAngle": lay.start_tilt, "scale": [1, 1, 1], "isDynamic": False, "isWall": False,
@@ -151,6 +151,10 @@ def run_pour(spec: PourSpec, workdir: Path, cache_root: Path | None = None) -> t
     state: dict[str, Any] = {"pourer": None, "next_sample": 0.0, "curve": [], "done": False, "stable_since": None,
                              "last": None, "steps": 0}
     t_end = spec.settle_s + profile.duration_s
+    # Counting may stop once the rotation back has begun: from then on the liquid recedes from the lip, so a
+    # received volume that has not changed for STABLE_FOR_S with nothing in the air is final (this skips most of
+    # the return, a third of a pour's simulated time).
+    t_return = spec.settle_s + profile.ramp_s + profile.hold_s
 
     def positions(fm: Any) -> np.ndarray:
         n = fm.numActiveParticles()
@@ -213,7 +217,7 @@ def run_pour(spec: PourSpec, workdir: Path, cache_root: Path | None = None) -> t
                       f" counts={counts} vmax={np.abs(vel).max():.3f} wall={time.time() - wall_start:.1f}",
                       file=sys.stderr, flush=True)
                 np.save(workdir / f"pos_{int(round(t * 1000)):06d}.npy", positions(fm_))
-            if t > t_end:
+            if t > t_return:
                 moving = counts[3] > 0
                 if state["curve"][-1][1] != state.get("stable_value") or moving:
                     state["stable_value"] = counts[0]
@@ -243,6 +247,8 @@ def run_pour(spec: PourSpec, workdir: Path, cache_root: Path | None = None) -> t
         "curve_t_s": [c[0] - spec.settle_s for c in state["curve"]],
         "curve_received_ml": [c[1] * ml for c in state["curve"]],
         "particle_radius_m": spec.particle_radius_m,
+        "viscosity_method": spec.viscosity_method, "viscosity_m2_s": spec.viscosity,
+        "landing_offset_m": spec.landing_offset_m,
         "simulated_s": float(t_stop), "wall_s": time.time() - wall_start,
         "steps": state["steps"], "threads": spec.threads, "engine": engine_version(), "geometry_hash": geo,
         "receiver_translation_m": lay.receiver_translation.tolist(), "exit_point_m": lay.exit_world.tolist(),

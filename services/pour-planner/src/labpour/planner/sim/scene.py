@@ -40,7 +40,11 @@ class PourSpec:
     particle_radius_m: float = 0.002
     max_angle_deg: float = 90.0  # receiver placement must clear the pourer up to this angle
     clearance_m: float = 0.004
-    viscosity: float = 0.01
+    # Water's kinematic viscosity with an implicit solver. The explicit "standard" model at 0.01 m²/s (10⁴× water) was
+    # unstable at these particle sizes: liquid at rest boiled at up to 3 m/s, shrank the time step tenfold and threw
+    # particles over the receiver's rim (pilot pours spilled ~40 %; at rest the implicit model stays below 0.03 m/s).
+    viscosity: float = 1.0e-6
+    viscosity_method: int = 6  # SPlisHSPlasH ViscosityMethods: 6 = Takahashi et al. 2015 (implicit)
     settle_s: float = 0.3  # simulated time before the rotation starts, so the liquid is at rest
     max_after_s: float = 4.0  # longest wait for the liquid to stop moving after the rotation ends
     threads: int = 1
@@ -50,6 +54,7 @@ class PourSpec:
     extra: dict[str, float] = field(default_factory=dict)
 
     def key(self) -> tuple[str, str, float, float, float, float, float]:
+        """What identifies a pour within one sweep (a sweep's manifest fixes the scene and fluid parameters)."""
         return (self.container, self.receiver, round(self.start_volume_ml, 3), round(self.angular_speed_deg_s, 4),
                 round(self.stop_angle_deg, 4), round(self.hold_s, 4), round(self.particle_radius_m, 6))
 

@@ -61,17 +61,19 @@ class ContainerDesign:
 
 
 # The paper's ranges: flask start 15-145 mL, stop 2-50 deg; bottle start 50-500 mL, stop 20-90 deg; hold 0.2-1.8 s.
-DESIGNS = {
 # Angular speed: the paper's 0.03 rad/s (1.7 deg/s) makes every pour minutes of simulated time; a UR5e turns its
-# wrist at 180 deg/s, so speed is chosen for simulation cost: 10 deg/s for the flask (30 deg/s surged the stream
-# past the receiver in a pilot pour), 15 deg/s for the bottle, whose angles are larger. The flask's landing offset
-# was measured in a pilot pour (60 mL, 30 deg, receiver moved away): the stream crossed the receiver's rim height
-# a median 30 mm beyond the exit point (its canted neck throws the stream forward); the bottle's, measured the same
-# way (250 mL, 45 deg, 15 deg/s), a median 29-35 mm at 20-30 mm below the exit point.
+# wrist at 180 deg/s, so speed is chosen for simulation cost: 10 deg/s for the flask, 15 deg/s for the bottle, whose
+# angles are larger. Landing offsets (receiver opening centre beyond the exit point) were measured in pilot pours with
+# the water-viscosity fluid, as where the stream crosses the receiver's rim height. Flask (90 mL, 37.5 deg, 1.8 s hold):
+# 10-90 % within 1-9 mm, the thin stream runs down the lip. Bottle: where its flow starts (the first ~30 mL) and in a
+# 390 mL, 34 deg, 0.4 s pour, 5-17 mm; a full-bore stream (250 mL at 45 deg, ~60 mL/s) is thrown 30-60 mm forward.
+# The receiver sits under the low flows that media volumes of 30-60 mL need; gushing pours spill, and the planner's
+# spill term keeps away from them.
+DESIGNS = {
     "Cell_Flask_160mL": ContainerDesign("Cell_Flask_160mL", Range(15, 145), Range(2, 50), Range(0.2, 1.8),
-                                        10.0, 0.0025, 0.028),
+                                        10.0, 0.0025, 0.004),
     "Gibco_500mL": ContainerDesign("Gibco_500mL", Range(50, 500), Range(20, 90), Range(0.2, 1.8),
-                                   15.0, 0.003, 0.032),
+                                   15.0, 0.003, 0.012),
 }
 
 
@@ -234,12 +236,14 @@ class Sweep:
         per = {c: sum(1 for r in recs if r["container"] == c) for c in self.config.containers}
         wall = sum(r["wall_s"] for r in recs)
         manifest = {
-            "engine": engine_version(), "method": "DFSPH, volume-map boundaries (Bender 2019), headless",
+            "engine": engine_version(),
+            "method": "DFSPH, volume-map boundaries (Bender 2019), implicit viscosity (Takahashi 2015) at water's "
+                      "1e-6 m²/s, headless",
             "sweep": self.config.as_dict(), "pours": len(recs), "pours_per_container": per,
             "pour_wall_s_total": round(wall, 1), "results_file": self.results.name,
             "results_sha256_16": file_hash(self.results),
-            "scene": {"receiver_rule": "upright receiver, opening centre half its radius beyond the exit point, "
-                                       "rim just below the lowest point of the pouring container",
+            "scene": {"receiver_rule": "upright receiver, opening centre the container's measured landing offset beyond "
+                                       "the exit point, rim just below the lowest point of the pouring container",
                       "omp_threads_per_pour": 1},
             "updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
