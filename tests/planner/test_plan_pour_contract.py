@@ -206,3 +206,22 @@ def test_retried_plan_replays_the_same_answer(client, coverage):
     a = client.post("/plan-pour", json=plan_body(coverage), headers=headers)
     b = client.post("/plan-pour", json=plan_body(coverage), headers=headers)
     assert a.status_code == b.status_code == 200 and a.json() == b.json()
+
+
+@pytest.mark.parametrize("method", ["surface", "lookup"])
+def test_plan_carries_the_received_curve_of_a_simulated_pour(client, coverage, method):
+    plan = client.post("/plan-pour", json=plan_body(coverage, method=method)).json()
+    curve = plan["received_curve"]
+    assert len(curve) >= 2
+    t = [p["t_s"] for p in curve]
+    v = [p["received_ml"] for p in curve]
+    assert t == sorted(t)
+    # the curve is a simulated pour's own record: it starts empty and never exceeds that pour's start volume
+    assert v[0] == pytest.approx(0.0, abs=1.0)
+    source = plan["curve_pour"]
+    assert max(v) <= source["start_volume_ml"] + 1e-6
+    lo, hi = coverage["stop_angle_deg"]["low"], coverage["stop_angle_deg"]["high"]
+    assert lo <= source["stop_angle_deg"] <= hi
+    if method == "lookup":  # the lookup's curve is the chosen row's: it ends at the predicted volume
+        assert source["stop_angle_deg"] == pytest.approx(plan["stop_angle_deg"])
+        assert v[-1] == pytest.approx(plan["predicted_received_ml"], abs=0.01)
