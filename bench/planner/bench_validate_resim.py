@@ -1,17 +1,22 @@
-"""Validation against the simulator: plan random requests with the surface, re-simulate each chosen plan in
-SPlisHSPlasH with the pool's scene, and report |received − target| and spill (mean, max) per container.
+"""Validation against the simulator: plan random requests, re-simulate each chosen plan in SPlisHSPlasH with the
+pool's scene, and report |received − target| and spill (mean, max) per container.
 
-    python -m bench.planner.bench_validate_resim [--n 30] [--pool DIR] [--method surface]
+    python -m bench.planner.bench_validate_resim [--n 30] [--workers 2] [--pool DIR] [--method surface]
 
-Each re-simulation is a full pour (about a minute of wall time or more); ``--n`` per pouring container.
+Each re-simulation is a full pour (10-40 s of wall time per worker). Results are appended to
+``var/bench/planner/resim-<method>-<pool hash>.jsonl`` as they finish, so a killed run continues where it stopped;
+the summary is printed and written beside it as Markdown.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import random
 import statistics
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
+from typing import Any
 
 from labpour.planner.planner import Planner, PlanningError
 from labpour.planner.pool import Pool, shipped_pool_dir
@@ -19,44 +24,92 @@ from labpour.planner.sim.engine import run_pour_subprocess
 from labpour.planner.sim.scene import PourSpec
 from labpour.planner.sim.sweep import DESIGNS
 
+SPILL_FREE_ML = 1.0
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--n", type=int, default=30)
-    ap.add_argument("--pool", type=Path, default=None)
-    ap.add_argument("--method", default="surface", choices=["surface", "lookup"])
-    ap.add_argument("--cache", type=Path, default=Path("var/planner/pool/mesh-cache"))
-    args = ap.parse_args()
-    planner = Planner(Pool.load(args.pool or shipped_pool_dir()))
-    rng = random.Random(5)
-    args.cache.mkdir(parents=True, exist_ok=True)
+
+def requests(planner: Planner, n: int, method: str, seed: int = 5) -> list[dict[str, Any]]:
+    """``n`` plannable random requests per pouring container (the same ones on every run with the same pool)."""
+    rng = random.Random(seed)
+    out = []
     for (c, r), model in planner.models.items():
-        d = DESIGNS[c]
-        errors, spills, predicted = [], [], []
         lo, hi = float(model.box.low[0]), float(model.box.high[0])
-        tries = 0
-        while len(errors) < args.n and tries < 5 * args.n:
+        found, tries = 0, 0
+        while found < n and tries < 20 * n:
             tries += 1
             start = round(rng.uniform(lo, hi), 1)
             target = round(rng.uniform(0.05, 0.4) * start, 1)
             try:
-                plan = planner.plan(c, r, start, target, None, args.method)
+                plan = planner.plan(c, r, start, target, None, method)
             except PlanningError:
                 continue
-            spec = PourSpec(c, r, start, plan.angular_speed_deg_s, round(plan.stop_angle_deg, 3),
-                            round(plan.hold_s, 3), particle_radius_m=d.particle_radius_m,
-                            max_angle_deg=d.stop_angle_deg.high, landing_offset_m=d.landing_offset_m)
-            rec = run_pour_subprocess(spec, cache_root=args.cache)
-            errors.append(abs(rec["received_ml"] - target))
-            spills.append(rec["spilled_ml"])
-            predicted.append(abs(plan.predicted_received_ml - rec["received_ml"]))
-            print(f"{c}: start {start} target {target} → plan θ={plan.stop_angle_deg:.1f}° hold={plan.hold_s:.2f} s "
-                  f"predicted {plan.predicted_received_ml:.1f} ± {2 * plan.std_ml:.1f}; simulated {rec['received_ml']:.1f} "
-                  f"mL, spill {rec['spilled_ml']:.1f} mL", flush=True)
-        if errors:
-            print(f"== {c} → {r} ({args.method}, {len(errors)} re-simulated plans): |received − target| mean "
-                  f"{statistics.fmean(errors):.2f} max {max(errors):.2f} mL; spill mean {statistics.fmean(spills):.2f} "
-                  f"max {max(spills):.2f} mL; |predicted − simulated| mean {statistics.fmean(predicted):.2f} mL")
+            found += 1
+            out.append({"container": c, "receiver": r, "start_ml": start, "target_ml": target,
+                        "angle_deg": round(plan.stop_angle_deg, 3), "hold_s": round(plan.hold_s, 3),
+                        "speed_deg_s": plan.angular_speed_deg_s, "predicted_ml": plan.predicted_received_ml,
+                        "predicted_spill_ml": plan.predicted_spill_ml, "std_ml": plan.std_ml})
+    return out
+
+
+def simulate(req: dict[str, Any], cache: Path) -> dict[str, Any]:
+    d = DESIGNS[req["container"]]
+    spec = PourSpec(req["container"], req["receiver"], req["start_ml"], req["speed_deg_s"], req["angle_deg"],
+                    req["hold_s"], particle_radius_m=d.particle_radius_m, max_angle_deg=d.stop_angle_deg.high,
+                    landing_offset_m=d.landing_offset_m)
+    rec = run_pour_subprocess(spec, cache_root=cache)
+    return {**req, "received_ml": rec["received_ml"], "spilled_ml": rec["spilled_ml"], "wall_s": rec["wall_s"]}
+
+
+def summary(rows: list[dict[str, Any]], method: str, pool: Pool) -> str:
+    lines = [f"# Re-simulated plans ({method}, pool `{pool.digest}`, {len(pool.rows)} pours)", "",
+             "| container | plans | \\|received − target\\| mean / max (mL) | spill mean / max (mL) | "
+             f"spill ≤ {SPILL_FREE_ML:g} mL | \\|predicted − simulated\\| mean (mL) | inside ±2σ |",
+             "|---|---|---|---|---|---|---|"]
+    for c in sorted({r["container"] for r in rows}):
+        sel = [r for r in rows if r["container"] == c]
+        err = [abs(r["received_ml"] - r["target_ml"]) for r in sel]
+        spill = [r["spilled_ml"] for r in sel]
+        pred = [abs(r["predicted_ml"] - r["received_ml"]) for r in sel]
+        inside = sum(abs(r["predicted_ml"] - r["received_ml"]) <= 2 * r["std_ml"] for r in sel)
+        lines.append(f"| {c} | {len(sel)} | {statistics.fmean(err):.2f} / {max(err):.2f} | "
+                     f"{statistics.fmean(spill):.2f} / {max(spill):.2f} | "
+                     f"{sum(s <= SPILL_FREE_ML for s in spill)}/{len(sel)} | {statistics.fmean(pred):.2f} | "
+                     f"{inside}/{len(sel)} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=30, help="requests per pouring container")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--pool", type=Path, default=None)
+    ap.add_argument("--method", default="surface", choices=["surface", "lookup"])
+    ap.add_argument("--cache", type=Path, default=Path("var/planner/pool/mesh-cache"))
+    ap.add_argument("--out", type=Path, default=Path("var/bench/planner"))
+    args = ap.parse_args()
+    pool = Pool.load(args.pool or shipped_pool_dir())
+    planner = Planner(pool)
+    args.cache.mkdir(parents=True, exist_ok=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = args.out / f"resim-{args.method}-{pool.digest}.jsonl"
+    done = [json.loads(line) for line in results.read_text().splitlines() if line.strip()] if results.exists() else []
+    key = lambda r: (r["container"], r["start_ml"], r["target_ml"])  # noqa: E731
+    seen = {key(r) for r in done}
+    todo = [q for q in requests(planner, args.n, args.method) if key(q) not in seen]
+    print(f"{len(done)} re-simulations already done, {len(todo)} to run on {args.workers} workers", flush=True)
+    with ThreadPoolExecutor(max_workers=max(1, args.workers)) as ex, results.open("a", encoding="utf-8") as fh:
+        futures = [ex.submit(simulate, q, args.cache) for q in todo]
+        for k, fut in enumerate(as_completed(futures), 1):
+            row = fut.result()
+            fh.write(json.dumps(row) + "\n")
+            fh.flush()
+            done.append(row)
+            print(f"[{k}/{len(todo)}] {row['container']}: start {row['start_ml']} target {row['target_ml']} → "
+                  f"θ={row['angle_deg']:.1f}° hold={row['hold_s']:.2f} s predicted {row['predicted_ml']:.1f} ± "
+                  f"{2 * row['std_ml']:.1f}; simulated {row['received_ml']:.1f} mL, spill {row['spilled_ml']:.1f} mL "
+                  f"({row['wall_s']:.0f} s)", flush=True)
+    text = summary(done, args.method, pool)
+    (args.out / f"resim-{args.method}-{pool.digest}.md").write_text(text, encoding="utf-8")
+    print(text)
 
 
 if __name__ == "__main__":
