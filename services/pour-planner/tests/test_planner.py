@@ -40,6 +40,24 @@ def test_surface_is_monotone_in_every_input_and_fits():
     assert rmse < 0.1 * sl.received_ml.std()
 
 
+def test_received_volume_may_fall_when_the_stream_overshoots_and_plans_avoid_the_spill():
+    # poured volume grows with every input, but beyond 50 deg the stream misses the receiver more and more
+    rng = np.random.default_rng(4)
+    n = 200
+    v, a, h = rng.uniform(50, 500, n), rng.uniform(20, 90, n), rng.uniform(0.2, 1.8, n)
+    poured = known_response(v, a, h)
+    spill = poured * np.clip((a - 50) / 30, 0, 1)
+    sl = PoolSlice("Gibco_500mL", "Cell_Flask_160mL", v, a, h, np.full(n, 15.0), poured - spill, spill,
+                   v - poured, 0.2, list(range(n)))
+    m = PairModel(sl)
+    recv, sp = m.predict(400.0, np.array([45.0, 85.0]), np.array([1.0, 1.0]))
+    assert recv[1] < recv[0]  # the steeper pour delivers less
+    assert sp[1] > sp[0] and (recv + sp <= 400.0 + 1e-9).all()
+    plan = m.plan_surface(400.0, 60.0, None)
+    assert abs(plan.predicted_received_ml - 60.0) < 3.0
+    assert plan.stop_angle_deg < 55.0 and plan.predicted_spill_ml < 5.0
+
+
 def test_lookup_picks_the_least_cost_row():
     sl = make_slice(n=60, seed=3)
     m = PairModel(sl)
