@@ -92,3 +92,54 @@ def test_async_client(flaky_server):
             return await client.send(Call("GET", "/flaky", parse_json))
 
     assert asyncio.run(run())["hits"] == 3
+
+
+@pytest.fixture()
+def camera_server(tmp_path):
+    """A served app answering ``GET /camera`` the way the robot gateway does: PNG bytes, annotations in headers."""
+    from fastapi import Response
+
+    router = APIRouter()
+    seen: list[dict[str, str]] = []
+
+    @router.get("/camera")
+    def camera(request: Request, target: str | None = None, depth: bool = False) -> Response:
+        seen.append(dict(request.query_params))
+        name = target or "media_bottle"
+        headers = {"X-Target": name, "X-Container": "Gibco_500mL", "X-Location": "bottle_rack_1",
+                   "X-True-Volume-ml": "412.500", "X-Camera-Distance-m": "0.300",
+                   "X-Intrinsics": "" if name == "uncalibrated" else "610.5000,611.2500,320.0000,240.0000"}
+        return Response(b"\x89PNG\r\n\x1a\n" + name.encode(), media_type="image/png", headers=headers)
+
+    app = create_app(name="camera-test", version="1", settings=ServiceSettings(state_dir=tmp_path), routers=[router])
+    with serve_app(app) as url:
+        yield url, seen
+
+
+def test_camera_view_returns_the_image_and_its_header_annotations(camera_server):
+    from labpour.core.clients import gateway
+
+    url, seen = camera_server
+    with SyncClient(url, retry=FAST) as client:
+        view = client.send(gateway.camera_view("wash_bottle"))
+        bare = client.send(gateway.camera_view("uncalibrated"))
+    assert view.png == b"\x89PNG\r\n\x1a\nwash_bottle"
+    assert view.intrinsics == {"fx": 610.5, "fy": 611.25, "cx": 320.0, "cy": 240.0}
+    assert view.true_volume_ml == 412.5 and view.distance_m == 0.3
+    assert (view.target, view.container, view.location) == ("wash_bottle", "Gibco_500mL", "bottle_rack_1")
+    assert view.headers["x-true-volume-ml"] == "412.500"
+    assert bare.intrinsics is None and bare.png.endswith(b"uncalibrated")
+    assert seen[0] == {"target": "wash_bottle", "depth": "false"}
+
+
+def test_camera_view_async_default_target_and_depth(camera_server):
+    from labpour.core.clients import gateway
+
+    url, seen = camera_server
+
+    async def run() -> object:
+        async with AsyncClient(url, retry=FAST) as client:
+            return await client.send(gateway.camera_view(depth=True))
+
+    view = asyncio.run(run())
+    assert view.target == "media_bottle" and seen[-1] == {"depth": "true"}

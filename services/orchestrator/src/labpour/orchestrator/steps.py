@@ -22,7 +22,7 @@ from typing import Any
 from pydantic import ValidationError
 from sqlalchemy import select
 
-from labpour.core.clients import AsyncClient, Call, RetryPolicy, ServiceError, ServiceUnavailable
+from labpour.core.clients import AsyncClient, RetryPolicy, ServiceError, ServiceUnavailable
 from labpour.core.clients import gateway as gw
 from labpour.core.clients import planner as pl
 from labpour.core.clients import vision as vision_api
@@ -322,15 +322,15 @@ class StepHandlers:
         viewed = 0
         for view in (1, 2):
             try:
-                png, headers = await self.gateway.send(camera_view(name))
+                shot = await self.gateway.send(gw.camera_view(name))
             except ServiceError as exc:
                 raise _service_error(exc, "gateway /camera") from exc
-            pngs.append(png)
-            images.append(self._save_image(run.id, f"{idx:03d}-camera-{view}.png", png))
+            pngs.append(shot.png)
+            images.append(self._save_image(run.id, f"{idx:03d}-camera-{view}.png", shot.png))
             viewed += 1
-            intrinsics = _intrinsics(headers.get("x-intrinsics")) or intrinsics
+            intrinsics = shot.intrinsics or intrinsics
             # Recorded for the report only (estimate vs truth); never used to decide anything.
-            twin_truth = _number(headers.get("x-true-volume-ml"))
+            twin_truth = shot.true_volume_ml
             try:
                 # One estimate over all views (the service averages them), with the masks for the report.
                 estimate = await self.vision.send(vision_api.estimate_volume(EstimateVolumeRequest(
@@ -403,26 +403,6 @@ class StepHandlers:
         session.add(WebhookRow(id=delivery, run_id=run.id, url=run.callback_url,
                                body=payload.model_dump_json(), status="pending", attempts=0,
                                next_attempt_at=0.0, created_at=utcnow()))
-
-
-def camera_view(target: str) -> Call[tuple[bytes, dict[str, str]]]:
-    """``GET /camera`` keeping the reply's headers (intrinsics of the image, the twin's annotations)."""
-    return Call("GET", "/camera", lambda reply: (reply.content, dict(reply.headers)),
-                params={"target": target, "depth": "false"})
-
-
-def _number(text: str | None) -> float | None:
-    try:
-        return float(text) if text else None
-    except ValueError:
-        return None
-
-
-def _intrinsics(text: str | None) -> dict[str, float] | None:
-    values = [_number(v) for v in (text or "").split(",")]
-    if len(values) != 4 or any(v is None for v in values):
-        return None
-    return dict(zip(("fx", "fy", "cx", "cy"), values, strict=True))
 
 
 def _defaults(run: RunRow) -> dict[str, Any]:

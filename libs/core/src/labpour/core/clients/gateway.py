@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any
+
+import httpx
 
 from labpour.core.clients.base import Call, body_of, parse_bytes, parse_json, parse_model
 from labpour.core.contracts.gateway import ExecuteRequest, Execution
@@ -40,6 +43,52 @@ def camera(target: str | None = None, *, depth: bool = False) -> Call[bytes]:
     if target:
         params["target"] = target
     return Call("GET", "/camera", parse_bytes, params=params)
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """One ``GET /camera`` reply: the PNG and what the gateway says about it in its headers."""
+
+    png: bytes
+    target: str | None = None
+    container: str | None = None
+    location: str | None = None
+    #: fx, fy, cx, cy of the image in pixels (``X-Intrinsics``); None when the gateway sent none.
+    intrinsics: dict[str, float] | None = None
+    #: The twin's own liquid volume of the container (``X-True-Volume-mL``): for reports, not for decisions.
+    true_volume_ml: float | None = None
+    distance_m: float | None = None
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+def _number(text: str | None) -> float | None:
+    try:
+        return float(text) if text else None
+    except ValueError:
+        return None
+
+
+def _intrinsics(text: str | None) -> dict[str, float] | None:
+    values = [_number(v) for v in (text or "").split(",")]
+    if len(values) != 4 or any(v is None for v in values):
+        return None
+    return {k: float(v) for k, v in zip(("fx", "fy", "cx", "cy"), values, strict=True) if v is not None}
+
+
+def parse_camera_view(reply: httpx.Response) -> CameraView:
+    headers = {k.lower(): v for k, v in reply.headers.items()}
+    return CameraView(png=reply.content, target=headers.get("x-target"), container=headers.get("x-container"),
+                      location=headers.get("x-location"), intrinsics=_intrinsics(headers.get("x-intrinsics")),
+                      true_volume_ml=_number(headers.get("x-true-volume-ml")),
+                      distance_m=_number(headers.get("x-camera-distance-m")), headers=headers)
+
+
+def camera_view(target: str | None = None, *, depth: bool = False) -> Call[CameraView]:
+    """``GET /camera`` with the reply's headers read: the image's intrinsics and the twin's annotations."""
+    params: dict[str, Any] = {"depth": str(depth).lower()}
+    if target:
+        params["target"] = target
+    return Call("GET", "/camera", parse_camera_view, params=params)
 
 
 def protective_stop() -> Call[Any]:
