@@ -20,6 +20,7 @@ from sqlalchemy import func, select
 from labpour.core.contracts.orchestrator import TERMINAL_STATUSES
 from labpour.orchestrator import inventory as inv
 from labpour.orchestrator import layout
+from labpour.orchestrator.background import BackgroundTask
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.store import InventoryRow, RunRow, StepRow, Store, utcnow
 from labpour.orchestrator.workflows import OPERATORS, WORKFLOWS, Condition, Effect, Step
@@ -56,7 +57,7 @@ class Engine:
         self.settings = settings
         self.handlers = handlers  # labpour.orchestrator.steps.StepHandlers
         self._wake = asyncio.Event()
-        self._task: asyncio.Task[None] | None = None
+        self._background = BackgroundTask("step-engine", self._loop)
         self.active_run: str | None = None
         self._warned = False
         # Mean step durations for the remaining-time estimate, recomputed after each finished step.
@@ -66,16 +67,10 @@ class Engine:
     # ---- lifecycle ------------------------------------------------------------------------------------
 
     def start(self) -> None:
-        self._task = asyncio.create_task(self._loop(), name="step-engine")
+        self._background.start()
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
-            self._task = None
+        await self._background.stop()
 
     def wake(self) -> None:
         self._wake.set()

@@ -14,6 +14,7 @@ import time
 import httpx
 from sqlalchemy import select
 
+from labpour.orchestrator.background import BackgroundTask
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.steps import sign
 from labpour.orchestrator.store import Store, WebhookRow, utcnow
@@ -25,19 +26,14 @@ class WebhookSender:
     def __init__(self, store: Store, settings: OrchestratorSettings) -> None:
         self.store = store
         self.settings = settings
-        self._task: asyncio.Task[None] | None = None
+        self._background = BackgroundTask("webhooks", self._loop)
         self._http = httpx.AsyncClient(timeout=settings.webhook_timeout_s)
 
     def start(self) -> None:
-        self._task = asyncio.create_task(self._loop(), name="webhooks")
+        self._background.start()
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
+        await self._background.stop()
         await self._http.aclose()
 
     async def _loop(self) -> None:
