@@ -91,9 +91,7 @@ def pour_figure(step: dict[str, Any], plan: dict[str, Any], path: Path) -> str:
     angles = [w["angle_deg"] for w in traj["waypoints"]]
     xs = [w["tcp_pose"][0] for w in traj["waypoints"]]
     zs = [w["tcp_pose"][2] for w in traj["waypoints"]]
-    curve = plan.get("received_curve") or plan.get("received_volume_curve")
-    ncols = 3 if curve else 2
-    fig, axes = plt.subplots(1, ncols, figsize=(4.2 * ncols, 3.4))
+    fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.4))
     axes[0].plot(times, angles)
     axes[0].axhline(plan["stop_angle_deg"], ls="--", lw=0.8, color="grey")
     axes[0].set_xlabel("t (s)")
@@ -106,20 +104,30 @@ def pour_figure(step: dict[str, Any], plan: dict[str, Any], path: Path) -> str:
     axes[1].set_title("TCP path (base frame)")
     axes[1].legend(fontsize=7)
     axes[1].axis("equal")
-    if curve:
-        ct = [p["t_s"] for p in curve]
-        cv = [p.get("received_ml", p.get("volume_ml")) for p in curve]
-        axes[2].plot(ct, cv, label="planned")
-        axes[2].axhline(plan["target_volume_ml"], ls="--", color="grey", label="target")
-        received = step["result"].get("received_ml")
-        if received is not None:
-            axes[2].axhline(received, color="tab:red", lw=1, label="received (twin)")
-        axes[2].set_xlabel("t (s)")
-        axes[2].set_ylabel("received volume (mL)")
-        axes[2].set_title("received-volume curve")
-        axes[2].legend(fontsize=7)
     fig.suptitle(f"{step['id']}: target {plan['target_volume_ml']:.1f} mL from {plan['start_volume_ml']:.0f} mL "
                  f"({plan['container']} → {plan['receiver']})", fontsize=9)
+    return _save(fig, path)
+
+
+def received_curve_figure(step: dict[str, Any], plan: dict[str, Any], path: Path) -> str | None:
+    """The planner's received-volume curve (the nearest simulated pour) against the target and what the
+    twin delivered; None when the plan carries no curve."""
+    curve = plan.get("received_curve") or []
+    if not curve:
+        return None
+    fig, ax = plt.subplots(figsize=(5.6, 3.4))
+    ax.plot([p["t_s"] for p in curve], [p["received_ml"] for p in curve], label="nearest simulated pour")
+    ax.axhline(plan["target_volume_ml"], ls="--", color="grey", label="target")
+    ax.axhline(plan["predicted_received_ml"], ls=":", color="tab:green", label="planned")
+    received = step["result"].get("received_ml")
+    if received is not None:
+        ax.axhline(received, color="tab:red", lw=1, label="received (twin)")
+    ax.set_xlabel("t from the start of the rotation (s)")
+    ax.set_ylabel("received volume (mL)")
+    source = plan.get("curve_pour") or {}
+    detail = ", ".join(f"{k} {v:g}" for k, v in source.items() if isinstance(v, int | float))
+    ax.set_title(f"{step['id']}: received-volume curve" + (f"\n({detail})" if detail else ""), fontsize=9)
+    ax.legend(fontsize=7)
     return _save(fig, path)
 
 
@@ -219,6 +227,10 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
             if plan:
                 figures.append((pour_figure(step, plan, out / f"{wf}-{step['index']:03d}-pour.png"),
                                 f"planned pour {step['id']}"))
+                curve = received_curve_figure(step, plan, out / f"{wf}-{step['index']:03d}-received-curve.png")
+                if curve:
+                    figures.append((curve, f"received volume over time of the simulated pour nearest to the plan of "
+                                           f"{step['id']}, with the target and the twin's received volume"))
         if estimates or pours:
             figures.append((volumes_figure(estimates, pours, out / f"{wf}-volumes.png"), "volumes"))
         analysis = next((s["result"] for s in run["steps"] if s["kind"] == "analyze" and s["status"] == "succeeded"),
