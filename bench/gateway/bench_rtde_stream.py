@@ -14,22 +14,13 @@ import httpx
 import numpy as np
 
 from bench.gateway.common import state_dir
+from labpour.gateway.ur_backend import recv_exact
 
 
 def _free(host: str) -> int:
     with socket.socket() as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
-
-
-def recv_exact(sock: socket.socket, n: int) -> bytes:
-    data = b""
-    while len(data) < n:
-        chunk = sock.recv(n - len(data))
-        if not chunk:
-            raise ConnectionError("closed")
-        data += chunk
-    return data
 
 
 def main() -> None:

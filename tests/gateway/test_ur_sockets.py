@@ -22,6 +22,8 @@ from typing import Any
 import httpx
 import pytest
 
+from labpour.gateway.ur_backend import recv_exact
+
 dashboard_client = pytest.importorskip("dashboard_client")
 rtde_receive = pytest.importorskip("rtde_receive")
 
@@ -223,19 +225,9 @@ def test_a_secondary_program_runs_beside_the_main_one(gateway: LiveGateway) -> N
 
 
 def _read_message(sock: socket.socket) -> tuple[int, bytes]:
-    head = _recv_exact(sock, 5)
+    head = recv_exact(sock, 5)
     length, kind = struct.unpack(">iB", head)
-    return kind, _recv_exact(sock, length - 5)
-
-
-def _recv_exact(sock: socket.socket, n: int) -> bytes:
-    data = b""
-    while len(data) < n:
-        chunk = sock.recv(n - len(data))
-        if not chunk:
-            raise ConnectionError("closed")
-        data += chunk
-    return data
+    return kind, recv_exact(sock, length - 5)
 
 
 def test_primary_interface_sends_version_then_robot_state(gateway: LiveGateway) -> None:
@@ -276,10 +268,10 @@ def test_secondary_reports_a_script_error_with_line_and_column(gateway: LiveGate
 
 def test_realtime_interface_streams_fixed_packets(gateway: LiveGateway) -> None:
     with socket.create_connection((gateway.ur_host, gateway.ports["realtime"]), timeout=5) as s:
-        head = _recv_exact(s, 4)
+        head = recv_exact(s, 4)
         (length,) = struct.unpack(">i", head)
         assert length == 1220
-        values = struct.unpack(">152d", _recv_exact(s, length - 4))
+        values = struct.unpack(">152d", recv_exact(s, length - 4))
         state = _wait_idle(gateway)
         assert max(abs(a - b) for a, b in zip(values[31:37], state["robot"]["joints"], strict=True)) < 1e-6
         assert values[94] == 7  # robot mode RUNNING
@@ -288,8 +280,8 @@ def test_realtime_interface_streams_fixed_packets(gateway: LiveGateway) -> None:
 def _rtde(sock: socket.socket, kind: int, payload: bytes = b"") -> tuple[int, bytes]:
     sock.sendall(struct.pack(">HB", len(payload) + 3, kind) + payload)
     while True:
-        size, got = struct.unpack(">HB", _recv_exact(sock, 3))
-        body = _recv_exact(sock, size - 3)
+        size, got = struct.unpack(">HB", recv_exact(sock, 3))
+        body = recv_exact(sock, size - 3)
         if got == kind:
             return got, body
 
@@ -311,8 +303,8 @@ def test_rtde_protocol_setup_and_not_found(gateway: LiveGateway) -> None:
             assert taken[0] == 0 and taken[1:].decode() == "IN_USE"
         assert _rtde(s, 83)[1] == b"\x01"
         s.sendall(struct.pack(">HBBiBB", 3 + 1 + 4 + 1 + 1, 85, reply[0], 7, 0b100, 0b100))
-        size, kind = struct.unpack(">HB", _recv_exact(s, 3))
-        body = _recv_exact(s, size - 3)
+        size, kind = struct.unpack(">HB", recv_exact(s, 3))
+        body = recv_exact(s, size - 3)
         assert kind == 85 and len(body) == 1 + 8 + 48 + 4
         time.sleep(0.2)
         assert gateway.state()["robot"]["digital_out"][2] is True

@@ -38,6 +38,17 @@ class URError(TwinError):
     pass
 
 
+def recv_exact(sock: socket.socket, n: int) -> bytes:
+    """Exactly ``n`` bytes from a stream socket (UR's interfaces frame every message by a length prefix)."""
+    data = b""
+    while len(data) < n:
+        chunk = sock.recv(n - len(data))
+        if not chunk:
+            raise ConnectionError("connection closed by the controller")
+        data += chunk
+    return data
+
+
 class RTDEReader:
     """A minimal RTDE protocol-2 client: subscribes to the state the gateway reports, at 125 Hz."""
 
@@ -59,20 +70,11 @@ class RTDEReader:
         if not self.updated.wait(5):
             raise URError("no RTDE data from the controller")
 
-    def _recv_exact(self, n: int) -> bytes:
-        data = b""
-        while len(data) < n:
-            chunk = self.sock.recv(n - len(data))
-            if not chunk:
-                raise ConnectionError("RTDE connection closed")
-            data += chunk
-        return data
-
     def _request(self, kind: int, payload: bytes = b"") -> bytes:
         self.sock.sendall(struct.pack(">HB", len(payload) + 3, kind) + payload)
         while True:
-            size, got = struct.unpack(">HB", self._recv_exact(3))
-            body = self._recv_exact(size - 3)
+            size, got = struct.unpack(">HB", recv_exact(self.sock, 3))
+            body = recv_exact(self.sock, size - 3)
             if got == kind:
                 return body
 
@@ -80,8 +82,8 @@ class RTDEReader:
         self.sock.settimeout(2.0)
         while not self._closed:
             try:
-                size, kind = struct.unpack(">HB", self._recv_exact(3))
-                body = self._recv_exact(size - 3)
+                size, kind = struct.unpack(">HB", recv_exact(self.sock, 3))
+                body = recv_exact(self.sock, size - 3)
             except (OSError, ConnectionError, struct.error):
                 return
             if kind != 85:
