@@ -9,7 +9,8 @@ import time
 import pytest
 
 from .conftest import TERMINAL, Cell, start_stopped
-from .test_workflows import assert_each_action_once
+from .test_workflow_change_media import PARAMETERS as CHANGE_MEDIA_PARAMETERS
+from .test_workflows import assert_each_action_once, assert_pours_recorded
 
 
 def kill(cell: Cell, service: str) -> None:
@@ -22,8 +23,8 @@ def kill(cell: Cell, service: str) -> None:
     assert cell.stack.running_pid(service) is None
 
 
-def killed_and_restarted_mid(cell: Cell, workflow: str, predicate) -> dict:
-    run_id = cell.start(workflow)
+def killed_and_restarted_mid(cell: Cell, workflow: str, predicate, **body) -> dict:
+    run_id = cell.start(workflow, **body)
     cell.wait_step(run_id, predicate)
     kill(cell, "orchestrator")
     start_stopped(cell.stack)  # the other services are still running; only the orchestrator starts again
@@ -44,12 +45,20 @@ def test_orchestrator_killed_mid_move_resumes_without_repeating(cell: Cell) -> N
     assert run["steps"][1]["attempts"] == 2  # the attempt in flight, then the reconciling one
 
 
-@pytest.mark.slow
 def test_orchestrator_killed_mid_pour_resumes_without_repeating(cell: Cell) -> None:
+    # Killed while the bottle is tilted over the flask: the gateway finishes that pour, the restarted
+    # orchestrator follows it by its key, records its volumes once and never pours again.
+    before = cell.truth()["objects"]
     run = killed_and_restarted_mid(cell, "change-media", lambda s: s["kind"] == "pour" and s["status"] == "running"
-                                   and s["execution_id"])
+                                   and s["execution_id"], parameters=CHANGE_MEDIA_PARAMETERS)
     pours = [s for s in run["steps"] if s["kind"] == "pour"]
-    assert max(p["attempts"] for p in pours) == 2
+    assert sorted(p["attempts"] for p in pours) == [1, 2]  # the pour in flight, then its reconciling attempt
+    assert_pours_recorded(run)
+    truth = cell.truth()["objects"]
+    for pour, bottle in zip(pours, ("wash_bottle", "media_bottle"), strict=True):
+        # Each bottle lost exactly what its one pour recorded: the reconciled pour was not poured again.
+        assert truth[bottle]["liquid_ml"] == pytest.approx(before[bottle]["liquid_ml"] - pour["result"]["poured_ml"],
+                                                           abs=0.5), bottle
 
 
 def test_gateway_killed_mid_move_is_never_sent_again_without_a_person(cell: Cell) -> None:

@@ -22,6 +22,25 @@ def assert_each_action_once(cell: Cell, run: dict) -> None:
     assert len(mine) == len(steps), "a physical action ran more than once"
 
 
+def assert_pours_recorded(run: dict) -> None:
+    """Every pour of the run recorded what the twin says left the source and arrived in the receiver."""
+    pours = [s for s in run["steps"] if s["kind"] == "pour"]
+    assert pours
+    for pour in pours:
+        result = pour["result"]
+        assert result["poured_ml"] > 0 and result["received_ml"] > 0, pour["id"]
+        assert result["received_ml"] <= result["poured_ml"] + 1e-2, pour["id"]
+
+
+def assert_record_matches_truth(cell: Cell, truth: dict, names: list[str]) -> None:
+    """The orchestrator's inventory says what the twin holds: volume, place and cap of each object."""
+    record = {i["name"]: i for i in cell.orchestrator.get("/inventory").json()["items"]}
+    for name in names:
+        assert record[name]["volume_ml"] == pytest.approx(truth[name]["liquid_ml"], abs=0.5), name
+        assert record[name]["location"] == truth[name]["location"], name
+        assert record[name]["capped"] == truth[name]["capped"], name
+
+
 def test_analyze_growth(cell: Cell) -> None:
     run = cell.wait(cell.start("analyze-growth"), {"finishedSuccessfully", "finishedWithError", "waitingForOperator"})
     assert run["status"] == "finishedSuccessfully", run["reason"]
@@ -33,15 +52,33 @@ def test_analyze_growth(cell: Cell) -> None:
     assert_each_action_once(cell, run)
 
 
+# Media volume the planner's shipped pool covers from the media bottle (the workflow's default, 60 mL, is beyond it).
+PASSAGE_PARAMETERS = {"wash_ml": 30.0, "media_ml": 30.0}
+
+
 @pytest.mark.slow
 def test_passage(cell: Cell) -> None:
-    run = cell.wait(cell.start("passage"), {"finishedSuccessfully", "finishedWithError", "waitingForOperator"})
+    # Slow (left out of `make test`) while the split cannot be planned: with the shipped pool the media
+    # pour delivers a few mL into the flask, below the start volumes the planner covers for flask pours,
+    # and the vision estimate of that little suspension is far too high, so the second split's plan is refused.
+    run = cell.wait(cell.start("passage", parameters=PASSAGE_PARAMETERS),
+                    {"finishedSuccessfully", "finishedWithError", "waitingForOperator"})
     assert run["status"] == "finishedSuccessfully", run["reason"]
+    assert run["progress_pct"] == 100.0
     truth = cell.truth()["objects"]
     record = {i["name"]: i for i in cell.orchestrator.get("/inventory").json()["items"]}
-    new = [n for n, i in record.items() if i["kind"] == "flask" and i["contents"] == "cells"]
+    new = sorted(n for n, i in record.items() if i["kind"] == "flask" and i["contents"] == "cells")
     assert len(new) == 3 and run["flask"] not in new
     for name in new:
-        assert truth[name]["location"].startswith("incubator_shelf_") and truth[name]["liquid_ml"] > 0
-    assert truth[run["flask"]]["location"].startswith("storage_slot_")
+        assert truth[name]["location"].startswith("incubator_shelf_") and truth[name]["capped"]
+        assert truth[name]["liquid_ml"] > 0
+    assert truth[run["flask"]]["location"].startswith("storage_slot_") and truth[run["flask"]]["capped"]
+    assert record[run["flask"]]["contents"] == "used"
+    assert_pours_recorded(run)
+    split = [s for s in run["steps"] if s["id"].startswith("split-into-three.") and s["kind"] in ("pour", "empty")]
+    assert len(split) == 3
+    # The suspension went into the three new flasks: each holds what its split step delivered.
+    received = sorted(s["result"]["received_ml"] for s in split)
+    assert sorted(truth[n]["liquid_ml"] for n in new) == pytest.approx(received, abs=0.5)
+    assert_record_matches_truth(cell, truth, [run["flask"], *new, "media_bottle", "wash_bottle", "waste"])
     assert_each_action_once(cell, run)
