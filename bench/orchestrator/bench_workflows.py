@@ -2,7 +2,10 @@
 completion rate. Resumable: results go line by line to var/bench/orchestrator/workflows.jsonl
 (``--fresh`` starts over); a summary is written to workflows.md next to it.
 
-Usage: ``python -m bench.orchestrator.bench_workflows [--runs 20] [--workflows a,b,c] [--fresh]``
+B and C pour ``--media-ml`` of media (default 30 mL, as the demo: the planner's shipped simulation pool
+does not deliver the workflows' own 60 mL from the media bottle and refuses it) and ``--wash-ml``.
+
+Usage: ``python -m bench.orchestrator.bench_workflows [--runs 20] [--workflows a,b,c] [--media-ml 30] [--fresh]``
 The paper on the real UR5e: A 78.3 s (100 %), B 461.4 s (100 %), C 841.2 s (90 %).
 """
 
@@ -20,11 +23,14 @@ PAPER_COMPLETION = {"analyze-growth": 100, "change-media": 100, "passage": 90}
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--workflows", default="a,b,c")
+    parser.add_argument("--media-ml", type=float, default=30.0, help="media poured in B and C (workflow default 60)")
+    parser.add_argument("--wash-ml", type=float, default=30.0, help="washing solution poured in B and C")
     parser.add_argument("--fresh", action="store_true")
     args = parser.parse_args()
+    pours = {"media_ml": args.media_ml, "wash_ml": args.wash_ml}
     results = OUT / "workflows.jsonl"
     if args.fresh:
         results.unlink(missing_ok=True)
@@ -39,18 +45,21 @@ def main() -> None:
             for n, (workflow, i) in enumerate(todo, 1):
                 lims.reset()
                 started = time.monotonic()
-                run = lims.run(workflow)
+                parameters = pours if workflow in ("change-media", "passage") else {}
+                run = lims.run(workflow, parameters)
                 row = {"workflow": workflow, "i": i, "status": run["status"], "wall_s": time.monotonic() - started,
                        "simulated_s": run.get("simulated_robot_s"), "reason": run.get("reason"),
-                       "run_id": run["run_id"]}
+                       "run_id": run["run_id"], "parameters": parameters,
+                       "stopped_at": run.get("current_step") if run["status"] != "finishedSuccessfully" else None}
                 append(results, row)
                 print(f"[{n}/{len(todo)}] {workflow} #{i}: {row['status']}  wall {row['wall_s']:.1f} s  "
                       f"robot {row['simulated_s'] or 0:.1f} s  {row['reason'] or ''}", flush=True)
         finally:
             stack.down()
     rows = load(results)
-    lines = ["| workflow | runs | completed | wall s (max mode), mean | simulated robot s, mean ± sd | paper s | "
-             "paper completion |", "|---|---|---|---|---|---|---|"]
+    lines = ["| workflow | parameters | runs | completed | wall s (max mode), mean / min / max | "
+             "simulated robot s, mean ± sd | paper s | paper completion |", "|---|---|---|---|---|---|---|---|"]
+    failures: list[str] = []
     for workflow in workflows:
         mine = [r for r in rows if r["workflow"] == workflow]
         ok = [r for r in mine if r["status"] == "finishedSuccessfully"]
@@ -59,13 +68,18 @@ def main() -> None:
         sims = [r["simulated_s"] for r in ok]
         walls = [r["wall_s"] for r in ok]
         sd = statistics.stdev(sims) if len(sims) > 1 else 0.0
-        lines.append(f"| {workflow} | {len(mine)} | {100 * len(ok) / len(mine):.0f} % | "
-                     f"{statistics.mean(walls) if walls else float('nan'):.1f} | "
-                     f"{statistics.mean(sims) if sims else float('nan'):.1f} ± {sd:.1f} | "
-                     f"{PAPER_WORKFLOW_S[workflow]} | {PAPER_COMPLETION[workflow]} % |")
+        used = sorted({", ".join(f"{k}={v:g}" for k, v in sorted((r.get("parameters") or {}).items())) or "defaults"
+                       for r in mine})
+        wall = f"{statistics.mean(walls):.1f} / {min(walls):.1f} / {max(walls):.1f}" if walls else "–"
+        sim = f"{statistics.mean(sims):.1f} ± {sd:.1f}" if sims else "–"
+        lines.append(f"| {workflow} | {'; '.join(used)} | {len(mine)} | {len(ok)} ({100 * len(ok) / len(mine):.0f} %) | "
+                     f"{wall} | {sim} | {PAPER_WORKFLOW_S[workflow]} | {PAPER_COMPLETION[workflow]} % |")
         for r in mine:
             if r["status"] != "finishedSuccessfully":
-                lines.append(f"|  ↳ #{r['i']} {r['status']} | | | | {r['reason']} | | |")
+                where = f" at {r['stopped_at']}" if r.get("stopped_at") else ""
+                failures.append(f"- {workflow} #{r['i']}: {r['status']}{where} after {r['wall_s']:.1f} s: {r['reason']}")
+    if failures:
+        lines += ["", "Not completed:", *failures]
     table = "\n".join(lines)
     (OUT / "workflows.md").write_text("# Workflows on the twin (max mode)\n\n" + table + "\n")
     print(table)
