@@ -61,6 +61,7 @@ class ContainerDesign:
 
 
 # The paper's ranges: flask start 15-145 mL, stop 2-50 deg; bottle start 50-500 mL, stop 20-90 deg; hold 0.2-1.8 s.
+# Ours are the paper's except the bottle's holds (below).
 # Angular speed: the paper's 0.03 rad/s (1.7 deg/s) makes every pour minutes of simulated time; a UR5e turns its
 # wrist at 180 deg/s, so speed is chosen for simulation cost: 10 deg/s for the flask, 15 deg/s for the bottle, whose
 # angles are larger. Landing offsets (receiver opening centre beyond the exit point) were measured in pilot pours with
@@ -68,11 +69,13 @@ class ContainerDesign:
 # 10-90 % within 1-9 mm, the thin stream runs down the lip. Bottle: where its flow starts (the first ~30 mL) and in a
 # 390 mL, 34 deg, 0.4 s pour, 5-17 mm; a full-bore stream (250 mL at 45 deg, ~60 mL/s) is thrown 30-60 mm forward.
 # The receiver sits under the low flows that media volumes of 30-60 mL need; gushing pours spill, and the planner's
-# spill term keeps away from them.
+# spill term keeps away from them. Bottle holds reach 4 s (the paper: 1.8 s): 24 pilot pours with holds up to 1.8 s
+# delivered at most 28 mL without a gush (spill 1-3 mL), all others spilled 20-380 mL; the longer holds let the
+# planner deliver 30-60 mL by holding just past the angle where the flow starts rather than by tipping further.
 DESIGNS = {
     "Cell_Flask_160mL": ContainerDesign("Cell_Flask_160mL", Range(15, 145), Range(2, 50), Range(0.2, 1.8),
                                         10.0, 0.0025, 0.004),
-    "Gibco_500mL": ContainerDesign("Gibco_500mL", Range(50, 500), Range(20, 90), Range(0.2, 1.8),
+    "Gibco_500mL": ContainerDesign("Gibco_500mL", Range(50, 500), Range(20, 90), Range(0.2, 4.0),
                                    15.0, 0.003, 0.012),
 }
 
