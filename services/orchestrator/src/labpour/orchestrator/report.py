@@ -125,8 +125,11 @@ def received_curve_figure(step: dict[str, Any], plan: dict[str, Any], path: Path
     ax.set_xlabel("t from the start of the rotation (s)")
     ax.set_ylabel("received volume (mL)")
     source = plan.get("curve_pour") or {}
-    detail = ", ".join(f"{k} {v:g}" for k, v in source.items() if isinstance(v, int | float))
-    ax.set_title(f"{step['id']}: received-volume curve" + (f"\n({detail})" if detail else ""), fontsize=9)
+    units = {"start_volume_ml": ("from", "{:.0f} mL"), "stop_angle_deg": ("stop", "{:.1f}°"),
+             "hold_s": ("hold", "{:.1f} s")}
+    detail = ", ".join(f"{units[k][0]} {units[k][1].format(v)}" if k in units else f"{k} {v:g}"
+                       for k, v in source.items() if isinstance(v, int | float))
+    ax.set_title(f"{step['id']}: received-volume curve" + (f"\n(simulated pour {detail})" if detail else ""), fontsize=9)
     ax.legend(fontsize=7)
     return _save(fig, path)
 
