@@ -47,6 +47,16 @@ def _checkpoint(path: Path, **state: object) -> None:
     tmp.replace(path)
 
 
+def _resume(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, state: dict, restart: bool) -> dict:
+    """Load model, optimizer and loop state from a checkpoint written by ``_checkpoint``; ``state`` when none."""
+    if not path.is_file() or restart:
+        return state
+    saved = torch.load(path, weights_only=False)
+    model.load_state_dict(saved["model"])
+    optimizer.load_state_dict(saved["optimizer"])
+    return saved["state"]
+
+
 def _threads(n: int) -> None:
     torch.set_num_threads(max(1, n))
 
@@ -143,13 +153,10 @@ def train_sde(args: argparse.Namespace) -> dict:
             return args.lr * (step + 1) / warm
         progress = min(1.0, (step - warm) / max(1, total - warm))
         return args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress)))
-    state = {"epoch": 0, "batches_done": 0, "history": [], "train_seconds": 0.0}
     ckpt_path = out / "checkpoint.pt"
-    if ckpt_path.is_file() and not args.restart:
-        saved = torch.load(ckpt_path, weights_only=False)
-        model.load_state_dict(saved["model"])
-        optimizer.load_state_dict(saved["optimizer"])
-        state = saved["state"]
+    state = _resume(ckpt_path, model, optimizer, {"epoch": 0, "batches_done": 0, "history": [], "train_seconds": 0.0},
+                    args.restart)
+    if state["epoch"] or state["batches_done"]:
         print(f"resumed at epoch {state['epoch']} batch {state['batches_done']}", flush=True)
     from tqdm import tqdm
 
@@ -313,13 +320,9 @@ def train_lve(args: argparse.Namespace) -> dict:
         raise SystemExit("no training samples with maps (run `process` first, or use --source gt)")
     model = LVE(args.variant)
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
-    state = {"epoch": 0, "history": [], "train_seconds": 0.0}
     ckpt_path = out / "checkpoint.pt"
-    if ckpt_path.is_file() and not args.restart:
-        saved = torch.load(ckpt_path, weights_only=False)
-        model.load_state_dict(saved["model"])
-        optimizer.load_state_dict(saved["optimizer"])
-        state = saved["state"]
+    state = _resume(ckpt_path, model, optimizer, {"epoch": 0, "history": [], "train_seconds": 0.0}, args.restart)
+    if state["epoch"]:
         print(f"resumed after epoch {state['epoch']}", flush=True)
     from tqdm import tqdm
 
