@@ -7,8 +7,12 @@ bottle holds 400 mL after a reset) and the cell is reset when it is below ``--mi
 A target the planner refuses (422, e.g. beyond what its simulation pool delivers) is recorded as
 refused with the planner's reason, and the next run starts from the same volume.
 
-Results: var/bench/orchestrator/pours.jsonl (resumable, ``--fresh`` starts over) and pours.md.
-Usage: ``python -m bench.orchestrator.bench_pour_error [--runs 20] [--targets 30,50] [--fresh]``
+``--start-volume true`` plans from the twin's true bottle volume instead of the camera estimate (a LIMS that
+knows the fill volume): the pour error of planner and twin alone, without the vision error.
+
+Results: var/bench/orchestrator/pours[-true].jsonl (resumable, ``--fresh`` starts over) and pours[-true].md.
+Usage: ``python -m bench.orchestrator.bench_pour_error [--runs 20] [--targets 30,50] [--start-volume vision|true]
+[--fresh]``
 """
 
 from __future__ import annotations
@@ -89,15 +93,15 @@ class Cell:
         assert estimate is not None
         return estimate.volume_ml, estimate.vessel_confidence, len(images)
 
-    def pour(self, target_ml: float) -> dict[str, Any]:
+    def pour(self, target_ml: float, plan_from: str = "vision") -> dict[str, Any]:
         true_start = self.bottle_ml()
         estimated, confidence, views = self.estimate()
         row: dict[str, Any] = {"target_ml": target_ml, "true_start_ml": true_start, "estimated_start_ml": estimated,
-                               "confidence": confidence, "views": views}
+                               "confidence": confidence, "views": views, "planned_from": plan_from}
         try:
             plan = self.planner.send(pl.plan_pour(PlanPourRequest(
-                container=BOTTLE_CONTAINER, receiver=FLASK_CONTAINER, start_volume_ml=estimated,
-                target_volume_ml=target_ml)))
+                container=BOTTLE_CONTAINER, receiver=FLASK_CONTAINER,
+                start_volume_ml=true_start if plan_from == "true" else estimated, target_volume_ml=target_ml)))
         except ServiceError as exc:
             if exc.status is None or exc.status >= 500:
                 raise
@@ -156,9 +160,12 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--targets", default="30,50")
     parser.add_argument("--min-start", type=float, default=100.0)
+    parser.add_argument("--start-volume", choices=["vision", "true"], default="vision",
+                        help="plan from the camera estimate (the workflow) or the twin's true volume")
     parser.add_argument("--fresh", action="store_true")
     args = parser.parse_args()
-    results = OUT / "pours.jsonl"
+    suffix = "" if args.start_volume == "vision" else "-true"
+    results = OUT / f"pours{suffix}.jsonl"
     if args.fresh:
         results.unlink(missing_ok=True)
     targets = [float(t) for t in args.targets.split(",")]
@@ -175,7 +182,7 @@ def main() -> None:
                     cell.prepare()
                     prepared_for = target
                 started = time.monotonic()
-                row = {"i": i, **cell.pour(target)}
+                row = {"i": i, **cell.pour(target, args.start_volume)}
                 row["wall_s"] = round(time.monotonic() - started, 3)
                 append(results, row)
                 head = (f"[{n}/{len(todo)}] target {target:g} mL from {row['true_start_ml']:.0f} mL "
@@ -189,7 +196,9 @@ def main() -> None:
             cell.close()
             stack.down()
     table = summary(load(results), targets)
-    (OUT / "pours.md").write_text("# Pour error in the twin (camera → vision → planner → pour)\n\n" + table + "\n")
+    title = ("camera → vision → planner → pour" if args.start_volume == "vision"
+             else "true start volume → planner → pour; the camera estimate is recorded, not used")
+    (OUT / f"pours{suffix}.md").write_text(f"# Pour error in the twin ({title})\n\n" + table + "\n")
     print(table)
 
 
