@@ -427,3 +427,10 @@ def test_liquid_mesh_inset_keeps_clear_of_the_walls():
     tube = get_container("Tube_15mL")  # a pointed tip: the inset section shrinks to nearly nothing there
     tv, tf = tube.liquid_mesh(8.0, 0.3, inset_m=1e-4)
     assert is_watertight(tf) and 0.95 * 8.0 < mesh_volume(tv, tf) * 1e6 < 8.0  # about wetted area x inset
+
+
+def test_pour_landing_offsets_are_the_planner_pilot_measurements():
+    assert get_container("Cell_Flask_160mL").pour_landing_offset_m == 0.004
+    assert get_container("Gibco_500mL").pour_landing_offset_m == 0.012
+    assert "pilot" in get_container("Gibco_500mL").pour_landing_offset_note
+    assert get_container("Duran_250mL").pour_landing_offset_m is None  # not measured

@@ -143,6 +143,10 @@ class Container:
     notes: str
     brim_reference_note: str
     pour_start_tilt_rad: float
+    # Horizontal distance (m) from the exit point to the point where a slow pour's stream crosses the
+    # receiver's rim height, measured along the pour direction; None where not measured.
+    pour_landing_offset_m: float | None
+    pour_landing_offset_note: str
     _built: Built = field(repr=False, compare=False)
     _grasp: tuple[float, float, float] = field(repr=False, compare=False)
     _grasp_note: str = field(repr=False, compare=False)
@@ -503,6 +507,8 @@ def _load() -> dict[str, Container]:
             notes=spec.get("notes", ""),
             brim_reference_note=spec.get("brim_reference_note", ""),
             pour_start_tilt_rad=float(pour.get("start_tilt_rad", 0.0)),
+            pour_landing_offset_m=float(pour["landing_offset_m"]) if "landing_offset_m" in pour else None,
+            pour_landing_offset_note=str(pour.get("landing_offset_note", "")),
             _built=built,
             _grasp=(0.0, 0.0, 0.0),
             _grasp_note="",
