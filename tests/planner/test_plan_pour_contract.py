@@ -144,14 +144,17 @@ def test_start_outside_the_covered_range(client, coverage, side):
 
 
 @pytest.mark.parametrize("method", ["surface", "lookup"])
-def test_target_beyond_what_the_pool_delivers(client, coverage, method):
-    start = mid(coverage["start_volume_ml"])
-    pool = client.get("/pool").json()
-    pair = next(p for p in pool["pairs"] if p["container"] == coverage["container"])
-    if pair["received_ml"][1] + 5 >= start:
-        pytest.skip("some simulation delivered nearly all of this start volume")
-    resp = client.post("/plan-pour", json=plan_body(coverage, start_volume_ml=start, target_volume_ml=start - 0.5,
-                                                     method=method))
+def test_target_beyond_what_the_pool_delivers(client, method):
+    # a pair whose simulations never delivered nearly all of a mid-range start volume
+    pairs = [p for p in client.get("/pool").json()["pairs"] if p["pours"] >= 6
+             and p["received_ml"][1] + 5 < 0.5 * sum(p["ranges"]["start_volume_ml"])]
+    if not pairs:
+        pytest.skip("for every pair some simulation delivered nearly all of a mid-range start volume")
+    pair = pairs[0]
+    start = round(0.5 * sum(pair["ranges"]["start_volume_ml"]), 1)
+    resp = client.post("/plan-pour", json={"container": pair["container"], "receiver": pair["receiver"],
+                                           "start_volume_ml": start, "target_volume_ml": start - 0.5,
+                                           "method": method})
     if method == "surface":
         assert_problem(resp, "body.target_volume_ml")
     else:  # the paper's lookup always answers, but must say it misses

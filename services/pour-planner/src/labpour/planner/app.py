@@ -49,6 +49,9 @@ def received_curve(pool: Pool, row: int | None) -> tuple[list[CurvePoint], dict[
     if curve is None or row is None:
         return [], None
     t, v = curve
+    t, v = t[t >= 0.0], v[t >= 0.0]  # from the start of the rotation (the simulation settles the liquid first)
+    if len(t) == 0:
+        return [], None
     keep = np.unique(np.linspace(0, len(t) - 1, min(len(t), MAX_CURVE_POINTS)).round().astype(int))
     r = pool.rows[row]
     source = {"start_volume_ml": float(r["start_volume_ml"]), "stop_angle_deg": float(r["stop_angle_deg"]),
