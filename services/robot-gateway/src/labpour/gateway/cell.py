@@ -327,10 +327,24 @@ class Cell:
         op = receiver.container.opening
         return pose.act(np.array(op.centre)), float(op.radius)
 
-    def pour_start_tcp(self, source: CellObject, receiver: CellObject, clearance_m: float = 0.01) -> list[float]:
-        """TCP pose with ``source`` at its catalogue pour-start tilt, exit point above the receiver's opening."""
-        assert source.container is not None
+    def pour_exit_point(self, source: Container, receiver: CellObject, clearance_m: float = 0.01) -> np.ndarray:
+        """Where a pour of ``source`` into ``receiver`` starts its exit point (world).
+
+        The landing rule: the receiver's opening centre lies the source's ``pour_landing_offset_m`` beyond
+        the exit point along the pour direction (0 where not measured), ``clearance_m`` below it.
+        """
         centre, _ = self.receiver_opening(receiver)
+        offset = source.pour_landing_offset_m or 0.0
+        return centre + UP * clearance_m - self.pour_direction(receiver) * offset
+
+    def pour_direction(self, receiver: CellObject) -> np.ndarray:
+        """Horizontal direction a pour into ``receiver`` tips the opening to (about its location's approach)."""
+        loc = self.locations.get(receiver.location, self.locations["flask_holder"])
+        return np.cross(loc.approach, UP)
+
+    def pour_start_tcp(self, source: CellObject, receiver: CellObject, clearance_m: float = 0.01) -> list[float]:
+        """TCP pose with ``source`` at its catalogue pour-start tilt, exit point at ``pour_exit_point``."""
+        assert source.container is not None
         loc = self.locations[receiver.location]
         tilt = source.container.pour_start_tilt_rad
         # The container tilts about its y axis (the approach direction), its opening moving to +x.
@@ -339,7 +353,7 @@ class Cell:
         upright = np.column_stack([x, y, UP])
         rot = upright @ pin.exp3(np.array([0.0, tilt, 0.0]))
         exit_c = source.container.liquid_exit_point(tilt)
-        origin = centre + UP * clearance_m - rot @ exit_c
+        origin = self.pour_exit_point(source.container, receiver, clearance_m) - rot @ exit_c
         return se3_to_pose(self.grasp_tcp(source, pin.SE3(rot, origin)))
 
     def location_occupant(self, location: str) -> str | None:
@@ -477,7 +491,8 @@ class Cell:
         """An open container with liquid in the gripper pours wherever it is tilted (URScript programs)."""
         obj = self.objects.get(self.held) if self.held else None
         if obj is not None and obj.container is not None and not obj.capped and obj.liquid_ml > 0:
-            self.pour = ActivePour(obj, None, PourModel(obj.container_name, PourParameters.randomised(self.rng)),
+            self.pour = ActivePour(obj, None, PourModel(obj.container_name,
+                                                        PourParameters.randomised(self.rng, obj.container_name)),
                                    ambient=True)
 
     def _stop_ambient(self) -> None:
@@ -599,11 +614,11 @@ class Cell:
             for where, receiver, clearance in (("flask_holder", holder_receiver, 0.01),
                                                ("waste", self.objects["waste"], 0.08)):
                 tcp = self.pour_start_tcp(probe, receiver, clearance)
-                centre, _ = self.receiver_opening(receiver)
+                exit_point = self.pour_exit_point(probe.container, receiver, clearance)  # type: ignore[arg-type]
                 pour_starts[container][where] = [round(v, 6) for v in tcp]
                 pour_details[container][where] = {
                     "tcp_pose": [round(v, 6) for v in tcp],
-                    "exit_point": [round(float(v), 6) for v in centre + UP * clearance],
+                    "exit_point": [round(float(v), 6) for v in exit_point],
                     "rotation_axis": [round(float(v), 6) for v in self.locations[receiver.location].approach],
                     "start_tilt_rad": probe.container.pour_start_tilt_rad,  # type: ignore[union-attr]
                 }

@@ -1,28 +1,35 @@
 """The twin's pour model: a reduced physical model on the catalogue's geometry.
 
 Model (per 2 ms controller step):
-- the container holds at most ``retained_volume_ml(tilt)`` (catalogue: free surface through the
-  exit lip); the excess ``E`` stands as a head ``h = E / A(tilt)`` above the lip, ``A`` the free
-  surface area at the lip (dV/dh of the catalogue's ``interior_volume_ml``);
+- the container holds at most ``retained_volume_ml(tilt)`` (catalogue: free surface through the exit
+  lip); the excess stands as a head ``h`` above the lip: the height of the free surface that holds the
+  whole volume at that tilt (tabulated from the catalogue's ``interior_volume_ml``);
 - it leaves over the lip as a weir: ``Q = C_d · 2/3 · √(2g) · b · h^1.5`` with ``b`` the lip width
-  (the opening's diameter times a width factor);
+  (the opening's diameter times a width factor); ``C_d`` lumps the nappe's contraction and the neck's
+  resistance;
 - at low flow part of it clings to the lip and runs down the outside of the source (``exp(-Q / Q_dribble)``
   of it): a share stays on the wall (lost), the rest drips straight down from the exit point; the rest
-  falls as a stream, leaving the crest horizontally at its mean speed ``C_d·√(2 g h)`` and landing after
-  the fall to the receiver's opening, spread with σ; what lands inside the receiver's opening radius is
-  received, the rest spilled;
+  falls as a stream, leaving the crest horizontally at ``k_throw · √(2 g h)`` and landing after the fall
+  to the receiver's opening, spread with σ; what lands inside the receiver's opening radius is received,
+  the rest spilled;
 - a receiver filled past its brim volume overflows (spilled).
 
-Randomisation (seeded, one draw per pour), so plans meet a world that is not the planner's model:
-``C_d`` 0.62 ± 20 %, lip width factor 1.0 ± 15 %, ``Q_dribble`` 1.5 mL/s ×/÷ 1.5 (log-uniform),
-share of the dribble lost on the wall 0.05–0.25, stream spread σ 3 mm ± 50 % (uniform in each range).
+Nominal values per pouring container come from ``data/pour_calibration.toml``, fitted to the planner's
+particle simulations by ``labpour.gateway.calibrate_pour``; other containers use the defaults below.
+Randomisation (seeded, one draw per pour) around them, so plans meet a world that is not the planner's
+model: ``C_d`` ± 20 %, lip width factor ± 15 %, ``Q_dribble`` ×/÷ 1.5 (log-uniform), the wall share
+× 1/3 … 5/3, σ ± 50 %, ``k_throw`` ± 20 % (uniform in each range).
 """
 
 from __future__ import annotations
 
+import bisect
 import math
-from dataclasses import asdict, dataclass
+import tomllib
+from dataclasses import asdict, dataclass, fields, replace
 from functools import lru_cache
+from importlib import resources
+from typing import Any
 
 import numpy as np
 
@@ -31,38 +38,62 @@ from labpour.core.containers import get_container
 G = 9.81
 TILT_GRID = np.radians(np.arange(0.0, 180.01, 0.5))
 TILT_STEP = float(TILT_GRID[1] - TILT_GRID[0])
+# Heads above the exit lip (m) at which the excess volume is tabulated; denser where pours run.
+HEAD_GRID = np.array([0.0, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.045, 0.07, 0.1, 0.15])
+_HEADS = HEAD_GRID.tolist()
 
 
 @dataclass(frozen=True)
 class PourParameters:
+    """Nominal or drawn parameters of one pour (see the module's docstring for their roles)."""
+
     discharge_coefficient: float = 0.62
     lip_width_factor: float = 1.0
     dribble_flow_ml_s: float = 1.5
     dribble_spill_fraction: float = 0.15
     stream_spread_m: float = 0.003
+    throw_speed_factor: float = 0.62
 
     @classmethod
-    def randomised(cls, rng: np.random.Generator) -> PourParameters:
-        return cls(
-            discharge_coefficient=0.62 * rng.uniform(0.8, 1.2),
-            lip_width_factor=rng.uniform(0.85, 1.15),
-            dribble_flow_ml_s=1.5 * math.exp(rng.uniform(math.log(1 / 1.5), math.log(1.5))),
-            dribble_spill_fraction=rng.uniform(0.05, 0.25),
-            stream_spread_m=0.003 * rng.uniform(0.5, 1.5),
+    def nominal(cls, container: str | None = None) -> PourParameters:
+        """The calibrated nominal values of ``container`` (``data/pour_calibration.toml``), else the defaults."""
+        values = calibration().get("containers", {}).get(container or "", {}).get("parameters", {})
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: float(v) for k, v in values.items() if k in names})
+
+    @classmethod
+    def randomised(cls, rng: np.random.Generator, container: str | None = None) -> PourParameters:
+        """One pour's parameters, drawn around the container's nominal values."""
+        n = cls.nominal(container)
+        return replace(
+            n,
+            discharge_coefficient=n.discharge_coefficient * rng.uniform(0.8, 1.2),
+            lip_width_factor=n.lip_width_factor * rng.uniform(0.85, 1.15),
+            dribble_flow_ml_s=n.dribble_flow_ml_s * math.exp(rng.uniform(math.log(1 / 1.5), math.log(1.5))),
+            dribble_spill_fraction=n.dribble_spill_fraction * rng.uniform(1 / 3, 5 / 3),
+            stream_spread_m=n.stream_spread_m * rng.uniform(0.5, 1.5),
+            throw_speed_factor=n.throw_speed_factor * rng.uniform(0.8, 1.2),
         )
 
     def as_dict(self) -> dict[str, float]:
         return {k: round(v, 6) for k, v in asdict(self).items()}
 
 
+@lru_cache(maxsize=1)
+def calibration() -> dict[str, Any]:
+    """The pour model's calibration against the planner's particle simulations (see ``calibrate_pour``)."""
+    path = resources.files("labpour.gateway").joinpath("data/pour_calibration.toml")
+    return tomllib.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+
+
 @lru_cache(maxsize=32)
-def container_tables(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Retained volume (mL), free-surface area at the lip (m²) and exit point (container frame) over ``TILT_GRID``."""
+def container_tables(name: str) -> tuple[np.ndarray, list[list[float]], np.ndarray]:
+    """Over ``TILT_GRID``: retained volume (mL); per tilt the excess volume (mL) standing at each head of
+    ``HEAD_GRID`` above the exit lip (from the catalogue's ``interior_volume_ml``); exit point (container frame)."""
     c = get_container(name)
     retained = np.empty_like(TILT_GRID)
-    area = np.empty_like(TILT_GRID)
+    excess_at_head: list[list[float]] = []
     exits = np.empty((len(TILT_GRID), 3))
-    dh = 5e-4
     for i, tilt in enumerate(TILT_GRID):
         tilt_f = float(tilt)
         if tilt_f == 0.0:
@@ -71,11 +102,10 @@ def container_tables(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         exits[i] = lip
         up = np.array([-math.sin(tilt_f), 0.0, math.cos(tilt_f)])
         h = float(up @ lip)
-        v0 = float(c.interior_volume_ml(h, tilt_f))
-        v1 = float(c.interior_volume_ml(h - dh, tilt_f))
-        retained[i] = v0
-        area[i] = max((v0 - v1) * 1e-6 / dh, 1e-5)
-    return retained, area, exits
+        volumes = np.asarray(c.interior_volume_ml(h + HEAD_GRID, tilt_f), dtype=float)
+        retained[i] = volumes[0]
+        excess_at_head.append(np.maximum.accumulate(volumes - volumes[0]).tolist())
+    return retained, excess_at_head, exits
 
 
 @dataclass
@@ -91,7 +121,7 @@ class PourModel:
     def __init__(self, container: str, params: PourParameters) -> None:
         self.container = get_container(container)
         self.params = params
-        self.retained, self.area, self.exits = container_tables(container)
+        self.retained, self.excess_at_head, self.exits = container_tables(container)
         self.lip_width_m = 2 * self.container.opening.radius * params.lip_width_factor
 
     def _lookup(self, table: np.ndarray, tilt: float) -> float:
@@ -106,6 +136,17 @@ class PourModel:
     def retained_ml(self, tilt: float) -> float:
         return self._lookup(self.retained, tilt)
 
+    def head_m(self, excess_ml: float, tilt: float) -> float:
+        """Height of the free surface above the exit lip with ``excess_ml`` above the retained volume."""
+        row = self.excess_at_head[min(int(round(abs(tilt) / TILT_STEP)), len(self.excess_at_head) - 1)]
+        k = bisect.bisect_right(row, excess_ml)
+        if k >= len(row):  # above the table: the last section's area carries on
+            area = (row[-1] - row[-2]) / (_HEADS[-1] - _HEADS[-2])
+            return _HEADS[-1] + (excess_ml - row[-1]) / max(area, 1e-3)
+        span = row[k] - row[k - 1]
+        f = 0.0 if span <= 0.0 else (excess_ml - row[k - 1]) / span
+        return _HEADS[k - 1] + f * (_HEADS[k] - _HEADS[k - 1])
+
     def exit_point(self, tilt: float) -> np.ndarray:
         """The lip point liquid leaves over (container frame), from the catalogue at 0.5° steps."""
         index = min(int(round(abs(tilt) / TILT_STEP)), len(TILT_GRID) - 1)
@@ -116,8 +157,7 @@ class PourModel:
         excess = volume_ml - self.retained_ml(tilt)
         if excess <= 0.0:
             return PourStep(0.0, 0.0, 0.0)
-        area = self._lookup(self.area, tilt)
-        head = excess * 1e-6 / area
+        head = self.head_m(excess, tilt)
         q = self.params.discharge_coefficient * (2.0 / 3.0) * math.sqrt(2 * G) * self.lip_width_m * head ** 1.5
         out = min(q * 1e6 * dt, excess)
         flow_ml_s = out / dt
@@ -130,8 +170,8 @@ class PourModel:
         if receiver_centre is None:
             return PourStep(out, 0.0, out)
         drop = max(float(exit_world[2] - receiver_centre[2]), 0.0)
-        # The stream leaves the crest at its mean speed Q / (b · 2h/3) = C_d · √(2 g h), horizontally.
-        speed = self.params.discharge_coefficient * math.sqrt(2 * G * head)
+        # The stream leaves the crest horizontally at a share of the head's free-fall speed √(2 g h).
+        speed = self.params.throw_speed_factor * math.sqrt(2 * G * head)
         throw = speed * math.sqrt(2 * drop / G)
         sigma = self.params.stream_spread_m
 

@@ -355,16 +355,17 @@ class Twin:
         """The planned container motion, sampled at 500 Hz, as TCP poses for the twin's grasp.
 
         The plan's tool path is a rigid motion ΔT(t) = P(t)·P(0)⁻¹ (a rotation about the exit point);
-        the twin carries it over to the cell (exit point above the receiver's opening, axis along the
-        receiver location's approach), applies it to the container placed there at the catalogue start
+        the twin carries it over to the cell (exit point where the landing rule puts it, the receiver's
+        opening centre the source's landing offset beyond it and 10 mm below; axis along the receiver
+        location's approach), applies it to the container placed there at the catalogue start
         tilt, and grips the container at its own grasp point.
         """
         traj = job.plan.trajectory
         with self.cell.lock:
             dst = self.cell.objects[job.receiver]
-            centre, _ = self.cell.receiver_opening(dst)
             clearance = 0.08 if dst.container is None else 0.01
-            cell_exit = centre + UP * clearance
+            assert src.container is not None
+            cell_exit = self.cell.pour_exit_point(src.container, dst, clearance)
             cell_axis = self.cell.locations[dst.location].approach if dst.location in self.cell.locations \
                 else self.cell.locations["flask_holder"].approach
             grasp_c = self.cell.grasp_point(src.container_name)
@@ -456,7 +457,7 @@ class Twin:
         src, dst, was_held, home_location = self._take_open_source(job.source, job.receiver, log)
         path = self.pour_tcp_poses(job, src)
         self.go_to_transit_of(self.robot.ik(path[0], self.transit_q(self.robot.q)), log)
-        params = self._pour_parameters()
+        params = self._pour_parameters(src.container_name)
         start_src, start_dst = src.liquid_ml, dst.liquid_ml
         pour = self.cell.begin_pour(src, dst, params)
         log("pour started", source=src.name, receiver=dst.name, source_ml=round(start_src, 3))
@@ -475,9 +476,10 @@ class Twin:
                 "plan_alignment": dict(self.last_alignment),
                 "planned_received_ml": job.plan.predicted_received_ml}
 
-    def _pour_parameters(self) -> PourParameters:
+    def _pour_parameters(self, container: str) -> PourParameters:
+        """Drawn around the container's calibrated nominal values, seeded by (seed, pour number)."""
         self.pours_run += 1
-        return PourParameters.randomised(np.random.default_rng([self.seed, self.pours_run]))
+        return PourParameters.randomised(np.random.default_rng([self.seed, self.pours_run]), container)
 
     def run_empty(self, job: EmptyJob, log: EventLog) -> dict[str, Any]:
         src, dst, was_held, home_location = self._take_open_source(job.source, job.receiver, log)
@@ -501,7 +503,7 @@ class Twin:
             rot = pin.SE3(pin.exp3(loc.approach * ang), np.zeros(3))
             about = pin.SE3(np.eye(3), exit_w) * rot * pin.SE3(np.eye(3), -exit_w)
             samples.append(se3_to_pose(about * start))
-        params = self._pour_parameters()
+        params = self._pour_parameters(src.container_name)
         start_src, start_dst = src.liquid_ml, dst.liquid_ml
         pour = self.cell.begin_pour(src, dst, params)
         log("emptying", source=src.name, receiver=dst.name)

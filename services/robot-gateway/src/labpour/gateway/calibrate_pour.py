@@ -1,0 +1,365 @@
+"""Calibrate the twin's pour model against the planner's particle simulations (the SPH pool).
+
+Every pool pour is replayed through ``PourModel`` as it was simulated: the same start volume, the same
+tilt profile (catalogue start tilt, rotate at ω to θ_stop, hold, rotate back, about the exit point) and
+the same receiver placement (the T75 upright, the centre of its opening the container's landing offset
+beyond the exit point, its rim as high as the pouring container allows, see ``simulated_rim_drop_m``).
+The model's nominal parameters are fitted per pouring container to the volume that left the container
+(received + spilled + in flight) and the received volume, on a fixed share of the rows; the rest is held
+out and reported.
+
+    python -m labpour.gateway.calibrate_pour --pool services/pour-planner/src/labpour/planner/data/pool \\
+        --out services/robot-gateway/reports/pour_calibration [--write-calibration]
+
+``--write-calibration`` writes the fitted values to the gateway's ``data/pour_calibration.toml`` (read
+by ``PourParameters.nominal``). A development tool: it reads the pool's CSV and manifest, not the planner.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass, fields, replace
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import minimize, minimize_scalar
+
+from labpour.core.containers import get_container, tilt_rotation
+from labpour.core.containers._geometry import Stations, stack_mesh
+from labpour.gateway.pour import PourModel, PourParameters
+
+# The planner's receiver rule (docs/planner.md "Receiver rule"; PourSpec's defaults): the simulated walls
+# are thickened outwards to 3 particle radii and every part of the pourer stays 4 mm above the rim.
+SIM_WALL_FACTOR = 3.0
+SIM_CLEARANCE_M = 0.004
+REPLAY_DT_S = 0.002  # the twin's controller step
+REPLAY_AFTER_S = 1.0  # simulated time after the rotation back ends (the liquid has receded from the lip)
+HELD_OUT_EVERY = 4  # rows whose key hashes to 0 mod 4 are held out of the fit
+# Fitted nominal parameters and the physical range each is kept in.
+BOUNDS = {"discharge_coefficient": (0.01, 1.0), "throw_speed_factor": (0.0, 1.5), "stream_spread_m": (0.0005, 0.03),
+          "dribble_spill_fraction": (0.0, 0.5)}
+FITTED = tuple(BOUNDS)
+MAX_EVALUATIONS = 100
+DEFAULT_OUT = Path("services/robot-gateway/reports/pour_calibration")
+CALIBRATION_FILE = Path(__file__).parent / "data" / "pour_calibration.toml"
+
+
+@dataclass(frozen=True)
+class PoolPour:
+    row: int
+    container: str
+    receiver: str
+    start_volume_ml: float
+    angular_speed_deg_s: float
+    stop_angle_deg: float
+    hold_s: float
+    particle_radius_m: float
+    received_ml: float
+    remaining_ml: float
+
+    @property
+    def left_ml(self) -> float:
+        """Volume that left the pouring container (received + spilled + in flight at the end)."""
+        return self.start_volume_ml - self.remaining_ml
+
+    @property
+    def held_out(self) -> bool:
+        """A fixed split by the pour's parameters, so it stays the same as the pool grows."""
+        key = f"{self.container}|{self.start_volume_ml:.3f}|{self.stop_angle_deg:.4f}|{self.hold_s:.4f}"
+        return int(hashlib.sha256(key.encode()).hexdigest(), 16) % HELD_OUT_EVERY == 0
+
+
+@dataclass(frozen=True)
+class Pool:
+    pours: list[PoolPour]
+    csv_sha256_16: str
+    manifest: dict[str, Any]
+
+    def design(self, container: str) -> dict[str, Any]:
+        return dict(self.manifest.get("sweep", {}).get("ranges", {}).get(container, {}))
+
+
+def load_pool(pool_dir: Path) -> Pool:
+    csv_path = pool_dir / "pours.csv"
+    data = csv_path.read_bytes()
+    rows = list(csv.DictReader(data.decode("utf-8").splitlines()))
+    pours = [PoolPour(i, r["container"], r["receiver"], float(r["start_volume_ml"]), float(r["angular_speed_deg_s"]),
+                      float(r["stop_angle_deg"]), float(r["hold_s"]), float(r["particle_radius_m"]),
+                      float(r["received_ml"]), float(r["remaining_ml"])) for i, r in enumerate(rows)]
+    manifest_path = pool_dir / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    return Pool(pours, hashlib.sha256(data).hexdigest()[:16], manifest)
+
+
+def _thick_outer_stations(inner: Stations, thickness_m: float, dz_m: float = 0.001) -> Stations:
+    """The simulation's outer hull: at least ``thickness_m`` away from the cavity in every direction."""
+    z_in = np.arange(inner.z_bottom, inner.z_top + 0.5 * dz_m, dz_m)
+    z_in[-1] = inner.z_top
+    cx, a, b, r = inner.at(z_in)
+    left, right = cx - a, cx + a
+    win = max(1, int(math.ceil(thickness_m / dz_m)))
+    rows = []
+    for i in range(len(z_in)):
+        lo, hi = max(0, i - win), min(len(z_in), i + win + 1)
+        le, ri, bb = float(left[lo:hi].min()), float(right[lo:hi].max()), float(b[lo:hi].max())
+        aa, bo = 0.5 * (ri - le) + thickness_m, bb + thickness_m
+        rows.append((float(z_in[i]), 0.5 * (ri + le), aa, bo, min(float(r[i]) + thickness_m, aa, bo)))
+    rows.insert(0, (inner.z_bottom - thickness_m, *rows[0][1:]))
+    return Stations.from_rows(rows)
+
+
+@lru_cache(maxsize=16)
+def simulated_rim_drop_m(container: str, receiver: str, particle_radius_m: float, max_angle_deg: float,
+                         landing_offset_m: float) -> float:
+    """How far the receiver's rim lies below the exit point in the pool's scenes.
+
+    The planner's rule: as high as possible while every part of the (thickened) pourer within the
+    receiver's reach stays ``SIM_CLEARANCE_M`` above it over 0 … ``max_angle_deg`` of pour angle.
+    """
+    pourer, recv = get_container(container), get_container(receiver)
+    wall = SIM_WALL_FACTOR * particle_radius_m
+    v, _ = stack_mesh(_thick_outer_stations(pourer.inner_stations, wall))
+    exit_local = pourer.liquid_exit_point(pourer.pour_start_tilt_rad)
+    reach = recv.opening.radius + wall + 0.02
+    lowest = math.inf
+    for theta in np.radians(np.linspace(0.0, max_angle_deg, 91)):
+        world = (v - exit_local) @ tilt_rotation(pourer.pour_start_tilt_rad + theta).T
+        near = np.hypot(world[:, 0] - landing_offset_m, world[:, 1]) < reach
+        if near.any():
+            lowest = min(lowest, float(world[near, 2].min()))
+    return -(min(lowest, 0.0) - SIM_CLEARANCE_M)
+
+
+def tilt_profile(pour: PoolPour, t: float) -> float:
+    """Pour angle θ(t) (rad): rotate at ω to θ_stop, hold, rotate back at ω."""
+    w = math.radians(pour.angular_speed_deg_s)
+    stop = math.radians(pour.stop_angle_deg)
+    t_up = stop / w
+    if t < t_up:
+        return w * t
+    if t < t_up + pour.hold_s:
+        return stop
+    return max(stop - w * (t - t_up - pour.hold_s), 0.0)
+
+
+@dataclass(frozen=True)
+class Replay:
+    left_ml: float
+    received_ml: float
+
+
+def replay(pour: PoolPour, params: PourParameters, rim_drop_m: float, landing_offset_m: float) -> Replay:
+    """The pool pour through the twin's pour model: the container rotates about the start exit point E
+    (world origin), pouring towards +x; the receiver's opening centre at (offset, 0, −drop)."""
+    model = PourModel(pour.container, params)
+    receiver = get_container(pour.receiver)
+    tilt0 = model.container.pour_start_tilt_rad
+    exit0 = model.exit_point(tilt0)
+    centre = np.array([landing_offset_m, 0.0, -rim_drop_m])
+    pour_dir = np.array([1.0, 0.0, 0.0])
+    w = math.radians(pour.angular_speed_deg_s)
+    end = 2 * math.radians(pour.stop_angle_deg) / w + pour.hold_s + REPLAY_AFTER_S
+    volume, left, received = pour.start_volume_ml, 0.0, 0.0
+    for k in range(int(math.ceil(end / REPLAY_DT_S))):
+        tilt = tilt0 + tilt_profile(pour, (k + 0.5) * REPLAY_DT_S)
+        if volume <= model.retained_ml(tilt):
+            continue
+        exit_world = tilt_rotation(tilt) @ (model.exit_point(tilt) - exit0)
+        step = model.step(volume, tilt, REPLAY_DT_S, exit_world, pour_dir, centre, receiver.opening.radius)
+        volume -= step.out_ml
+        left += step.out_ml
+        received += step.received_ml
+    return Replay(left, received)
+
+
+def scene_of(pool: Pool, pour: PoolPour) -> tuple[float, float]:
+    """(rim drop, landing offset) of a pool pour's scene."""
+    design = pool.design(pour.container)
+    offset = get_container(pour.container).pour_landing_offset_m
+    if offset is None:
+        raise ValueError(f"{pour.container}: no landing offset in the catalogue")
+    if "landing_offset_m" in design and abs(float(design["landing_offset_m"]) - offset) > 1e-9:
+        raise ValueError(f"{pour.container}: the pool was simulated with landing offset "
+                         f"{design['landing_offset_m']} m, the catalogue says {offset} m")
+    max_angle = float(design.get("stop_angle_deg", [0.0, 90.0])[1])
+    return simulated_rim_drop_m(pour.container, pour.receiver, pour.particle_radius_m, max_angle, offset), offset
+
+
+def replay_all(pool: Pool, pours: list[PoolPour], params: PourParameters) -> np.ndarray:
+    """(n, 2) array of replayed [left, received] mL."""
+    out = np.empty((len(pours), 2))
+    for i, p in enumerate(pours):
+        r = replay(p, params, *scene_of(pool, p))
+        out[i] = (r.left_ml, r.received_ml)
+    return out
+
+
+def rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2))) if len(a) else float("nan")
+
+
+def fit_container(pool: Pool, container: str, start: PourParameters) -> tuple[PourParameters, dict[str, Any]]:
+    """Least squares over the fitted rows, in two steps: the volume that leaves depends on C_d alone (lip
+    width fixed), so C_d is fitted to it first; then the stream's landing parameters to the received volume."""
+    rows = [p for p in pool.pours if p.container == container and not p.held_out]
+    truth = np.array([[p.left_ml, p.received_ml] for p in rows])
+    evaluations = 0
+
+    def errors(params: PourParameters, column: int) -> float:
+        nonlocal evaluations
+        evaluations += 1
+        return float(np.mean((replay_all(pool, rows, params)[:, column] - truth[:, column]) ** 2))
+
+    lo, hi = BOUNDS["discharge_coefficient"]
+    flow = minimize_scalar(lambda x: errors(replace(start, discharge_coefficient=math.exp(x)), 0),
+                           bounds=(math.log(lo), math.log(hi)), method="bounded", options={"xatol": 0.005})
+    flowing = replace(start, discharge_coefficient=float(math.exp(flow.x)))
+    landing = [n for n in FITTED if n != "discharge_coefficient"]
+
+    def landed(x: np.ndarray) -> PourParameters:
+        return replace(flowing, **{name: float(v) for name, v in zip(landing, x, strict=True)})
+
+    res = minimize(lambda x: errors(landed(x), 1), np.array([getattr(start, n) for n in landing]),
+                   method="Nelder-Mead", bounds=[BOUNDS[n] for n in landing],
+                   options={"xatol": 1e-3, "fatol": 0.05, "maxfev": MAX_EVALUATIONS})
+    return landed(res.x), {"evaluations": evaluations, "mse_poured_ml2": float(flow.fun),
+                           "mse_received_ml2": float(res.fun)}
+
+
+def evaluate(pool: Pool, container: str, params: PourParameters) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for split, held in (("fitted", False), ("held_out", True)):
+        rows = [p for p in pool.pours if p.container == container and p.held_out == held]
+        sim = np.array([[p.left_ml, p.received_ml] for p in rows]).reshape(-1, 2)
+        twin = replay_all(pool, rows, params).reshape(-1, 2)
+        out[split] = {"rows": len(rows), "rmse_poured_ml": rmse(twin[:, 0], sim[:, 0]),
+                      "rmse_received_ml": rmse(twin[:, 1], sim[:, 1]),
+                      "sim": sim.tolist(), "twin": twin.tolist()}
+    return out
+
+
+def write_calibration(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], pool_dir: Path) -> None:
+    lines = ["# The twin's pour model fitted to the planner's SPH pool (python -m labpour.gateway.calibrate_pour).",
+             f'pool = "{pool_dir.as_posix()}"', f'pool_csv_sha256_16 = "{pool.csv_sha256_16}"',
+             f'fitted = "{time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}"', ""]
+    for container, fit in fits.items():
+        lines += [f"[containers.{container}]", f"rows_fitted = {fit['after']['fitted']['rows']}",
+                  f"rows_held_out = {fit['after']['held_out']['rows']}",
+                  f"fitted_rows = {json.dumps(fit['fitted_rows'])}"]
+        for split in ("fitted", "held_out"):
+            for what in ("poured", "received"):
+                lines.append(f"rmse_{what}_{split}_ml = {fit['after'][split][f'rmse_{what}_ml']:.3f}")
+        lines.append(f"[containers.{container}.parameters]")
+        p = fit["params"]
+        lines += [f"{f.name} = {getattr(p, f.name):.6g}" for f in fields(p)]
+        lines.append("")
+    path.write_text("\n".join(lines))
+
+
+def scatter_png(path: Path, fits: dict[str, dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(fits), 2, figsize=(10, 4.6 * len(fits)), squeeze=False)
+    for r, (container, fit) in enumerate(fits.items()):
+        for c, what in enumerate(("poured (left the container)", "received")):
+            ax = axes[r][c]
+            top = 1.0
+            for stage, marker in (("before", "x"), ("after", "o")):
+                for split, colour in (("fitted", "tab:blue"), ("held_out", "tab:orange")):
+                    d = fit[stage][split]
+                    if not d["rows"]:
+                        continue
+                    sim, twin = np.array(d["sim"]), np.array(d["twin"])
+                    top = max(top, float(sim[:, c].max()), float(twin[:, c].max()) if stage == "after" else 0.0)
+                    ax.scatter(sim[:, c], twin[:, c], marker=marker, s=18, color=colour,
+                               alpha=0.35 if stage == "before" else 0.9,
+                               label=f"{stage}, {split.replace('_', '-')} (RMSE {d[f'rmse_{what.split()[0]}_ml']:.1f} mL)")
+            ax.plot([0, top], [0, top], color="grey", lw=0.8)
+            ax.set_xlim(0, top * 1.05)
+            ax.set_ylim(0, top * 1.3)
+            ax.set_xlabel(f"SPH pool, {what} (mL)")
+            ax.set_ylabel(f"twin, {what} (mL)")
+            ax.set_title(f"{container}: {what}")
+            ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def report_md(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], pool_dir: Path, seconds: float) -> None:
+    lines = ["# Twin pour model vs the planner's SPH pool", "",
+             f"Pool `{pool_dir.as_posix()}` (pours.csv sha256/16 `{pool.csv_sha256_16}`, {len(pool.pours)} rows); "
+             f"every {HELD_OUT_EVERY}th row by a hash of its parameters held out. "
+             "Poured = the volume that left the container (SPH: start − remaining). "
+             f"Command: `python -m labpour.gateway.calibrate_pour --pool {pool_dir.as_posix()} --out {path.parent}` "
+             f"({seconds:.0f} s).", "",
+             ("| container | parameters | rows fitted / held out | RMSE poured, fitted | held out "
+              "| RMSE received, fitted | held out |"),
+             "|---|---|---|---|---|---|---|"]
+    for container, fit in fits.items():
+        for stage in ("before", "after"):
+            d = fit[stage]
+            p = fit["start"] if stage == "before" else fit["params"]
+            desc = (f"{stage}: C_d {p.discharge_coefficient:.3f}, throw speed {p.throw_speed_factor:.3f}, "
+                    f"σ {p.stream_spread_m * 1000:.1f} mm, wall share {p.dribble_spill_fraction:.3f}")
+            lines.append(f"| {container} | {desc} | {d['fitted']['rows']} / {d['held_out']['rows']} | "
+                         f"{d['fitted']['rmse_poured_ml']:.2f} | {d['held_out']['rmse_poured_ml']:.2f} | "
+                         f"{d['fitted']['rmse_received_ml']:.2f} | {d['held_out']['rmse_received_ml']:.2f} |")
+    lines += ["", "Scene of each replay: rim drop below the exit point and landing offset (the planner's rule):", ""]
+    for container, fit in fits.items():
+        lines.append(f"- {container}: rim {fit['rim_drop_m'] * 1000:.1f} mm below the exit point, "
+                     f"opening centre {fit['landing_offset_m'] * 1000:.0f} mm beyond it")
+    lines += ["", "![twin vs SPH](twin_vs_sph.png)", ""]
+    path.write_text("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--pool", type=Path, required=True, help="pool folder (pours.csv, manifest.json)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="report folder")
+    ap.add_argument("--containers", nargs="*", default=None, help="pouring containers (default: all in the pool)")
+    ap.add_argument("--write-calibration", action="store_true", help=f"write {CALIBRATION_FILE.name}")
+    args = ap.parse_args(argv)
+    t0 = time.time()
+    pool = load_pool(args.pool)
+    containers = args.containers or sorted({p.container for p in pool.pours})
+    fits: dict[str, dict[str, Any]] = {}
+    for container in containers:
+        start = PourParameters()  # the uncalibrated model
+        params, info = fit_container(pool, container, start)
+        sample = next(p for p in pool.pours if p.container == container)
+        drop, offset = scene_of(pool, sample)
+        fits[container] = {"start": start, "params": params, "fit": info, "rim_drop_m": drop,
+                           "landing_offset_m": offset, "before": evaluate(pool, container, start),
+                           "after": evaluate(pool, container, params),
+                           "fitted_rows": [p.row for p in pool.pours if p.container == container and not p.held_out]}
+        a = fits[container]["after"]
+        print(f"{container}: {params.as_dict()}; RMSE poured "
+              f"{a['fitted']['rmse_poured_ml']:.2f}/{a['held_out']['rmse_poured_ml']:.2f}, received "
+              f"{a['fitted']['rmse_received_ml']:.2f}/{a['held_out']['rmse_received_ml']:.2f} mL (fitted/held out)",
+              flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    scatter_png(args.out / "twin_vs_sph.png", fits)
+    report_md(args.out / "README.md", pool, fits, args.pool, time.time() - t0)
+    summary = {c: {"parameters": {f.name: getattr(f_["params"], f.name) for f in fields(f_["params"])},
+                   **{stage: {s: {k: v for k, v in f_[stage][s].items() if k not in ("sim", "twin")}
+                              for s in ("fitted", "held_out")} for stage in ("before", "after")}}
+               for c, f_ in fits.items()}
+    (args.out / "summary.json").write_text(json.dumps({"pool_csv_sha256_16": pool.csv_sha256_16, **summary}, indent=1))
+    if args.write_calibration:
+        write_calibration(CALIBRATION_FILE, pool, fits, args.pool)
+    print(f"wrote {args.out}/README.md, twin_vs_sph.png, summary.json ({time.time() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""The twin's pour model against the planner's SPH pool, and the landing rule of its pour placement."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from labpour.core.containers import get_container
+from labpour.gateway.calibrate_pour import load_pool, replay_all, rmse, simulated_rim_drop_m
+from labpour.gateway.pour import PourParameters, calibration
+
+POOL = Path(__file__).resolve().parents[2] / "services/pour-planner/src/labpour/planner/data/pool"
+POURERS = ("Cell_Flask_160mL", "Gibco_500mL")
+# Upper bounds on the RMSE (mL) of the calibrated model over all shipped pool rows, poured / received.
+# Measured with `python -m labpour.gateway.calibrate_pour` on the 103-row pool (sha256/16 dad642cc708f15ce), all
+# rows: flask 1.42 / 2.14 mL, bottle 5.89 / 8.09 mL (docs/gateway.md "Pour model"); the bounds are those plus
+# 50 % for the rows the pool is still gaining.
+RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (2.2, 3.3), "Gibco_500mL": (9.0, 12.2)}
+
+
+@pytest.mark.parametrize("container", POURERS)
+def test_replayed_scene_is_the_planners_receiver_rule(container: str) -> None:
+    """The calibration replays each pour in the simulated scene: the same landing offset and rim height."""
+    from labpour.planner.sim.scene import PourSpec, layout
+    from labpour.planner.sim.sweep import DESIGNS
+
+    design = DESIGNS[container]
+    assert design.landing_offset_m == get_container(container).pour_landing_offset_m
+    spec = PourSpec(container, "Cell_Flask_160mL", 100.0, design.angular_speed_deg_s, 20.0, 1.0,
+                    particle_radius_m=design.particle_radius_m, max_angle_deg=design.stop_angle_deg.high,
+                    landing_offset_m=design.landing_offset_m)
+    lay = layout(spec)
+    drop = simulated_rim_drop_m(container, "Cell_Flask_160mL", design.particle_radius_m, design.stop_angle_deg.high,
+                                design.landing_offset_m)
+    assert drop == pytest.approx(lay.exit_world[2] - lay.receiver_rim_z, abs=1e-9)
+    opening_x = lay.receiver_translation[0] + get_container("Cell_Flask_160mL").opening.centre[0]
+    assert opening_x - lay.exit_world[0] == pytest.approx(design.landing_offset_m, abs=1e-12)
+
+
+@pytest.mark.parametrize("container", POURERS)
+def test_calibrated_model_reproduces_the_pool_and_beats_the_uncalibrated_one(container: str) -> None:
+    pool = load_pool(POOL)
+    rows = [p for p in pool.pours if p.container == container]
+    assert rows
+    sim = np.array([[p.left_ml, p.received_ml] for p in rows])
+    calibrated = replay_all(pool, rows, PourParameters.nominal(container))
+    uncalibrated = replay_all(pool, rows, PourParameters())
+    poured_bound, received_bound = RMSE_BOUNDS_ML[container]
+    assert rmse(calibrated[:, 0], sim[:, 0]) <= poured_bound
+    assert rmse(calibrated[:, 1], sim[:, 1]) <= received_bound
+    assert rmse(calibrated[:, 0], sim[:, 0]) < 0.5 * rmse(uncalibrated[:, 0], sim[:, 0])
+    assert rmse(calibrated[:, 1], sim[:, 1]) < 0.5 * rmse(uncalibrated[:, 1], sim[:, 1])
+
+
+def test_calibration_file_records_its_pool_and_rows() -> None:
+    data = calibration()
+    assert len(data["pool_csv_sha256_16"]) == 16
+    names = {f.name for f in fields(PourParameters)}
+    for container in POURERS:
+        entry = data["containers"][container]
+        assert entry["rows_fitted"] == len(entry["fitted_rows"]) > 0 and entry["rows_held_out"] > 0
+        assert set(entry["parameters"]) <= names
+        assert PourParameters.nominal(container) != PourParameters()  # the fitted values are used
+
+
+def test_per_pour_randomisation_is_drawn_around_the_calibrated_values() -> None:
+    nominal = PourParameters.nominal("Gibco_500mL")
+    rng = np.random.default_rng(3)
+    draws = [PourParameters.randomised(rng, "Gibco_500mL") for _ in range(400)]
+    cd = np.array([d.discharge_coefficient for d in draws]) / nominal.discharge_coefficient
+    throw = np.array([d.throw_speed_factor for d in draws]) / nominal.throw_speed_factor
+    assert cd.min() >= 0.8 and cd.max() <= 1.2 and cd.std() > 0.05
+    assert throw.min() >= 0.8 and throw.max() <= 1.2
+    assert PourParameters.nominal("Duran_250mL") == PourParameters()  # not calibrated: the defaults
+
+
+def test_pour_starts_follow_the_landing_rule(client: TestClient) -> None:
+    """GET /cell's pour start puts the exit point the landing offset short of the receiver's opening centre
+    (along the pour direction, horizontal and perpendicular to the rotation axis), 10 mm above it."""
+    cell = client.get("/cell").json()
+    twin = client.app.state.gateway.twin  # type: ignore[attr-defined]
+    opening = twin.cell.opening_at("Cell_Flask_160mL", "flask_holder")
+    for container in POURERS:
+        start = cell["pour_start"][container]["flask_holder"]
+        exit_point, axis = np.array(start["exit_point"]), np.array(start["rotation_axis"])
+        towards_opening = opening - exit_point
+        assert towards_opening[2] == pytest.approx(-0.01, abs=1e-6)
+        horizontal = towards_opening[:2]
+        assert np.linalg.norm(horizontal) == pytest.approx(get_container(container).pour_landing_offset_m, abs=1e-6)
+        assert abs(float(horizontal @ axis[:2])) < 1e-6  # along the pour direction, not the axis
+        pour_direction = np.cross(axis, [0.0, 0.0, 1.0])[:2]
+        assert float(horizontal @ pour_direction) > 0  # the opening lies beyond the exit point
