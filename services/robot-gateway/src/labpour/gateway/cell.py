@@ -138,6 +138,7 @@ class Cell:
         robot.collision_check = self.collision_reason
         robot.gripper_hook = self.gripper_event
         robot.listeners.append(self.on_step)
+        robot.listen_while_idle = lambda: self.pour is not None
 
     # ---- building ---------------------------------------------------------------------------------
     def _box(self, centre: list[float], size: list[float], yaw: float = 0.0, name: str = "") -> int:

@@ -113,6 +113,9 @@ class Robot:
         self.clock = PaceClock(speed_factor)
         self.abort = threading.Event()
         self.listeners: list[Callable[[Robot], None]] = []  # called after every step (cell sync)
+        # Long idles skip the listeners between their ends (nothing moves) unless this says a step matters
+        # (liquid pouring from a held container keeps flowing while the arm stands still).
+        self.listen_while_idle: Callable[[], bool] | None = None
         self.registers: dict[str, dict[int, object]] = {
             k: {} for k in ("input_int", "input_double", "input_bit", "output_int", "output_double", "output_bit")}
         self.paused = False
@@ -284,13 +287,14 @@ class Robot:
             self.qd = np.zeros(6)
             self.qd_target = np.zeros(6)
         self.refresh()
+        every_step = steps < 50 or (self.listen_while_idle is not None and self.listen_while_idle())
         for _ in range(steps):
             if self.abort.is_set():
                 raise ProgramAborted(self.stop_reason or "program stopped")
             with self.lock:
                 self._catch_up()
                 self.sim_time += CONTROL_PERIOD_S
-            if self.listeners and steps < 50:
+            if self.listeners and every_step:
                 for listener in self.listeners:
                     listener(self)
             self.clock.wait(self.sim_time)
