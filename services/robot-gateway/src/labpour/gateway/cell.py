@@ -545,8 +545,10 @@ class Cell:
         if pour.ambient:
             pour.receiver = self._receiver_below(exit_world, src)
             pour.receiver_opening = None
-        # Liquid leaves towards the container's +x (the side the opening tips to), horizontally.
-        dx, dy = pose.rotation[0, 0], pose.rotation[1, 0]
+        # Liquid leaves horizontally towards where the opening points (its axis, projected): the container's
+        # +x would turn backwards once the tilt passes 90 degrees.
+        axis = pose.rotation @ np.asarray(src.container.opening.axis)
+        dx, dy = float(axis[0]), float(axis[1])
         norm = math.hypot(dx, dy)
         pour_dir = np.array([dx / norm, dy / norm, 0.0]) if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
         if pour.receiver_opening is None and pour.receiver is not None:
