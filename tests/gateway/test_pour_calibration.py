@@ -13,6 +13,9 @@ from labpour.core.containers import get_container
 from labpour.gateway.calibrate_pour import load_pool, replay_all, rmse, simulated_rim_drop_m
 from labpour.gateway.pour import PourParameters, calibration
 
+from .conftest import pour_plan, run
+from .test_http_api import _prepare_pour
+
 POOL = Path(__file__).resolve().parents[2] / "services/pour-planner/src/labpour/planner/data/pool"
 POURERS = ("Cell_Flask_160mL", "Gibco_500mL")
 # Upper bounds on the RMSE (mL) of the calibrated model over all shipped pool rows, poured / received.
@@ -94,3 +97,14 @@ def test_pour_starts_follow_the_landing_rule(client: TestClient) -> None:
         assert abs(float(horizontal @ axis[:2])) < 1e-6  # along the pour direction, not the axis
         pour_direction = np.cross(axis, [0.0, 0.0, 1.0])[:2]
         assert float(horizontal @ pour_direction) > 0  # the opening lies beyond the exit point
+
+
+def test_a_bottle_tilted_past_90_degrees_pours_into_the_flask_not_behind_the_lip(client: TestClient) -> None:
+    """The stream leaves towards where the opening points: tilted past 90° (start 75.5° + 25°) the bottle's
+    stream still lands in the flask placed by the landing rule, so most of what leaves is received."""
+    _prepare_pour(client)
+    plan = pour_plan(client.get("/cell").json(), stop_deg=25.0, speed_deg_s=15.0, hold_s=0.5)
+    ex = run(client, {"kind": "pour", "plan": plan, "source": "media_bottle", "receiver": "flask_1"})
+    assert ex["status"] == "succeeded", ex["error"]
+    assert ex["result"]["max_tilt_deg"] > 95.0
+    assert ex["poured_ml"] > 10.0 and ex["poured_ml"] > 3 * ex["spilled_ml"]
