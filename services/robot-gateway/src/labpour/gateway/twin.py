@@ -476,8 +476,9 @@ class Twin:
                 "plan_alignment": dict(self.last_alignment),
                 "planned_received_ml": job.plan.predicted_received_ml}
 
-    def _pour_parameters(self, container: str) -> PourParameters:
-        """Drawn around the container's calibrated nominal values, seeded by (seed, pour number)."""
+    def _pour_parameters(self, container: str | None = None) -> PourParameters:
+        """Drawn around the container's calibrated nominal values (the defaults for None), seeded by (seed,
+        pour number)."""
         self.pours_run += 1
         return PourParameters.randomised(np.random.default_rng([self.seed, self.pours_run]), container)
 
