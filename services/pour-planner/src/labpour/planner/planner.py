@@ -71,9 +71,12 @@ class PairModel:
         # does not (a steeper or longer pour throws the stream past a narrow opening), so it is their difference.
         self.poured = MonotoneSurface(self.box, static, scale).fit(x, sl.received_ml + sl.spilled_ml)
         self.spill = MonotoneSurface(self.box, static, scale).fit(x, sl.spilled_ml)
-        # No plan is predicted to spill less than the least any simulation of this pair spilled (the bottle's stream
-        # always wets the outside of its neck); the fitted surface alone can reach zero below the data.
-        self.min_spill = float(sl.spilled_ml.min())
+        # No plan is predicted to spill a smaller share of what it pours than any simulation of this pair that poured
+        # did (the bottle's stream always wets the outside of its neck: 4-10 % of a gentle pour); the fitted surface
+        # alone reaches zero below the data.
+        poured = sl.received_ml + sl.spilled_ml
+        pouring = poured >= 10 * sl.particle_volume_ml
+        self.min_spill_share = float((sl.spilled_ml[pouring] / poured[pouring]).min()) if pouring.any() else 0.0
         recv_fit, _ = self.predict_rows(x)
         self.residual = sl.received_ml - recv_fit
         self.speed = float(np.median(sl.speed_deg_s))
@@ -90,7 +93,7 @@ class PairModel:
         """(received, spilled) mL at rows of (start volume, stop angle, hold)."""
         start = x[:, 0]
         poured = np.clip(self.poured(x), 0.0, start)
-        spill = np.minimum(np.maximum(self.spill(x), self.min_spill), poured)
+        spill = np.minimum(np.maximum(self.spill(x), self.min_spill_share * poured), poured)
         return poured - spill, spill
 
     def predict(self, start: float, angle: FloatArray, hold: FloatArray) -> tuple[FloatArray, FloatArray]:
