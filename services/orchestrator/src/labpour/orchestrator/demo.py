@@ -121,10 +121,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="twin speed: a factor of real time (default 5) or 'max' (as fast as the CPU allows)")
     parser.add_argument("--workflows", default="change-media,analyze-growth")
     # The paper's change media pours 30 mL of washing solution and 60 mL of media (the workflow's defaults).
-    # The shipped simulation pool delivers at most about 40-50 mL from the media bottle, so the planner
-    # refuses 60 mL; the demo asks for what the pool covers and the report shows target vs poured.
-    parser.add_argument("--media-ml", type=float, default=30.0,
-                        help="media to pour in change media (default 30; the workflow's own default is 60)")
+    parser.add_argument("--media-ml", type=float, default=None,
+                        help="media to pour in change media (default: the workflow's own, 60 mL)")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "reports" / "demo")
     parser.add_argument("--run-dir", type=Path, default=REPO_ROOT / "var" / "demo")
     parser.add_argument("--orchestrator-url", help="use a running stack instead of starting one")
@@ -152,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_workflows(orchestrator_url: str, gateway_url: str, workflows: list[str], out_dir: Path, speed: str,
-                  media_ml: float) -> int:
+                  media_ml: float | None) -> int:
     """Run each workflow through the public API, following its events; write the report; 1 if any failed."""
     records: list[RunRecord] = []
     failed = False
@@ -160,7 +158,8 @@ def run_workflows(orchestrator_url: str, gateway_url: str, workflows: list[str],
             httpx.Client(base_url=gateway_url, timeout=30.0) as gateway:
         for workflow in workflows:
             started = time.monotonic()
-            parameters = {"media_ml": media_ml} if workflow in ("change-media", "passage") else {}
+            parameters = ({"media_ml": media_ml} if media_ml is not None and workflow in ("change-media", "passage")
+                          else {})
             if parameters:
                 print(f"{workflow}: pouring {media_ml:g} mL of media (the workflow's default is 60 mL)", flush=True)
             reply = orchestrator.post("/runs", json={"workflow": workflow, "parameters": parameters},
