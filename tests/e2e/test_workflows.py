@@ -52,15 +52,11 @@ def test_analyze_growth(cell: Cell) -> None:
     assert_each_action_once(cell, run)
 
 
-# Media volume the planner's shipped pool covers from the media bottle (the workflow's default, 60 mL, is beyond it).
+# 30 mL pours, as the change-media test: the smaller volumes keep the run short.
 PASSAGE_PARAMETERS = {"wash_ml": 30.0, "media_ml": 30.0}
 
 
-@pytest.mark.slow
 def test_passage(cell: Cell) -> None:
-    # Slow (left out of `make test`) while the split cannot be planned: with the shipped pool the media
-    # pour delivers a few mL into the flask, below the start volumes the planner covers for flask pours,
-    # and the vision estimate of that little suspension is far too high, so the second split's plan is refused.
     run = cell.wait(cell.start("passage", parameters=PASSAGE_PARAMETERS),
                     {"finishedSuccessfully", "finishedWithError", "waitingForOperator"})
     assert run["status"] == "finishedSuccessfully", run["reason"]
