@@ -32,7 +32,7 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from labpour.core.containers import get_container, tilt_rotation
-from labpour.core.containers._geometry import Stations, stack_mesh
+from labpour.core.containers.pour_scene import receiver_rim_drop_m
 from labpour.gateway.pour import PourModel, PourParameters
 
 # The planner's receiver rule (docs/planner.md "Receiver rule"; PourSpec's defaults): the simulated walls
@@ -98,43 +98,13 @@ def load_pool(pool_dir: Path) -> Pool:
     return Pool(pours, hashlib.sha256(data).hexdigest()[:16], manifest)
 
 
-def _thick_outer_stations(inner: Stations, thickness_m: float, dz_m: float = 0.001) -> Stations:
-    """The simulation's outer hull: at least ``thickness_m`` away from the cavity in every direction."""
-    z_in = np.arange(inner.z_bottom, inner.z_top + 0.5 * dz_m, dz_m)
-    z_in[-1] = inner.z_top
-    cx, a, b, r = inner.at(z_in)
-    left, right = cx - a, cx + a
-    win = max(1, int(math.ceil(thickness_m / dz_m)))
-    rows = []
-    for i in range(len(z_in)):
-        lo, hi = max(0, i - win), min(len(z_in), i + win + 1)
-        le, ri, bb = float(left[lo:hi].min()), float(right[lo:hi].max()), float(b[lo:hi].max())
-        aa, bo = 0.5 * (ri - le) + thickness_m, bb + thickness_m
-        rows.append((float(z_in[i]), 0.5 * (ri + le), aa, bo, min(float(r[i]) + thickness_m, aa, bo)))
-    rows.insert(0, (inner.z_bottom - thickness_m, *rows[0][1:]))
-    return Stations.from_rows(rows)
-
-
 @lru_cache(maxsize=16)
 def simulated_rim_drop_m(container: str, receiver: str, particle_radius_m: float, max_angle_deg: float,
                          landing_offset_m: float) -> float:
-    """How far the receiver's rim lies below the exit point in the pool's scenes.
-
-    The planner's rule: as high as possible while every part of the (thickened) pourer within the
-    receiver's reach stays ``SIM_CLEARANCE_M`` above it over 0 … ``max_angle_deg`` of pour angle.
-    """
-    pourer, recv = get_container(container), get_container(receiver)
-    wall = SIM_WALL_FACTOR * particle_radius_m
-    v, _ = stack_mesh(_thick_outer_stations(pourer.inner_stations, wall))
-    exit_local = pourer.liquid_exit_point(pourer.pour_start_tilt_rad)
-    reach = recv.opening.radius + wall + 0.02
-    lowest = math.inf
-    for theta in np.radians(np.linspace(0.0, max_angle_deg, 91)):
-        world = (v - exit_local) @ tilt_rotation(pourer.pour_start_tilt_rad + theta).T
-        near = np.hypot(world[:, 0] - landing_offset_m, world[:, 1]) < reach
-        if near.any():
-            lowest = min(lowest, float(world[near, 2].min()))
-    return -(min(lowest, 0.0) - SIM_CLEARANCE_M)
+    """How far the receiver's rim lies below the exit point in the pool's scenes (the planner's rule, shared
+    through ``labpour.core.containers.pour_scene``, with the planner's wall factor and clearance)."""
+    return receiver_rim_drop_m(get_container(container), get_container(receiver), SIM_WALL_FACTOR * particle_radius_m,
+                               landing_offset_m, max_angle_deg, SIM_CLEARANCE_M)
 
 
 def tilt_profile(pour: PoolPour, t: float) -> float:

@@ -4,22 +4,23 @@ World frame: z up, gravity -z, the pour tips the opening towards +x about the wo
 container's catalogue frame is turned by its tilt ``τ(t) = start tilt + θ(t)`` about y and translated so
 that its liquid exit point (the lip it pours over at the start tilt) stays at the world point ``E``.
 
-Receiver placement rule: the receiver stands upright (tilt 0) with the centre of its opening below the
-exit point, shifted by half its opening radius towards the pour (a slow stream leaving over a lip falls
-just beyond it), and as high as possible while every part of the pouring container stays at least
-``clearance`` above the receiver's rim over the whole range of pour angles swept.
+Receiver placement rule: the receiver stands upright (tilt 0) with the centre of its opening the landing
+offset beyond the exit point towards the pour (measured per pouring container; without one, the wall plus
+half the opening radius), and as high as possible while every part of the pouring container stays at least
+``clearance`` above the receiver's rim over the whole range of pour angles swept
+(``labpour.core.containers.pour_scene``, shared with the twin's calibration).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from labpour.core.containers import Container, get_container, tilt_rotation
-from labpour.core.containers._geometry import Stations, shell_mesh, stack_mesh
+from labpour.core.containers._geometry import shell_mesh
+from labpour.core.containers.pour_scene import receiver_rim_drop_m, thickened_outer_stations
 
 FloatArray = NDArray[np.float64]
 # SPlisHSPlasH gives each fluid particle the volume (and mass) of (2r)^3 (it reports it); a lattice at spacing 2r sums
@@ -118,18 +119,9 @@ def layout(spec: PourSpec) -> SceneLayout:
     wall = spec.wall_factor * spec.particle_radius_m
     offset = spec.landing_offset_m if spec.landing_offset_m is not None else wall + 0.5 * op.radius
     target_xy = np.array([exit_world[0] + offset, 0.0])
-    # Lowest point of the pourer near the receiver's mouth over all angles up to max_angle_deg.
-    v = simulation_outer_vertices(pourer, wall)
-    reach = op.radius + wall + 0.02
-    lowest = math.inf
-    for theta in np.radians(np.linspace(0.0, spec.max_angle_deg, 91)):
-        rot = _rot_y(pourer.pour_start_tilt_rad + theta)
-        world = (v - exit_local) @ rot.T + exit_world
-        near = np.hypot(world[:, 0] - target_xy[0], world[:, 1] - target_xy[1]) < reach
-        if near.any():
-            lowest = min(lowest, float(world[near, 2].min()))
+    rim_z = float(exit_world[2]) - receiver_rim_drop_m(pourer, receiver, wall, offset, spec.max_angle_deg,
+                                                       spec.clearance_m)
     rim_top_local = float(receiver.inner_stations.z_top)
-    rim_z = min(lowest, exit_world[2]) - spec.clearance_m
     translation = np.array([target_xy[0] - opening_centre[0], -opening_centre[1], rim_z - rim_top_local])
     floor_z = translation[2] + float(receiver.inner_stations.z_bottom) - wall
     return SceneLayout(spec, exit_local, exit_world, translation, rim_z, floor_z)
@@ -173,40 +165,9 @@ def classify(lay: SceneLayout, world: FloatArray, theta_rad: float) -> tuple[int
     return int(received.sum()), int(remaining.sum()), int(spilled.sum()), int((other & ~spilled).sum())
 
 
-def thick_outer_stations(container: Container, thickness_m: float, dz_m: float = 0.001) -> Stations:
-    """An outer hull at least ``thickness_m`` away from the cavity in every direction.
-
-    The catalogue's walls (1-2 mm) are thinner than a fluid particle; particle boundaries that thin leak.
-    The simulated wall keeps the catalogue's cavity exactly (so volumes and the lip are the real ones) and
-    thickens outwards: each outer section encloses the cavity's sections within ±thickness in height, grown
-    by the thickness, so steps and shoulders stay thick too.
-    """
-    st = container.inner_stations
-    z_in = np.arange(st.z_bottom, st.z_top + 0.5 * dz_m, dz_m)
-    z_in[-1] = st.z_top
-    cx, a, b, r = st.at(z_in)
-    left, right, half_b = cx - a, cx + a, b
-    rows = []
-    n = len(z_in)
-    win = max(1, int(math.ceil(thickness_m / dz_m)))
-    for i in range(n):
-        lo, hi = max(0, i - win), min(n, i + win + 1)
-        le, ri, bb = float(left[lo:hi].min()), float(right[lo:hi].max()), float(half_b[lo:hi].max())
-        aa, bo = 0.5 * (ri - le) + thickness_m, bb + thickness_m
-        rows.append((float(z_in[i]), 0.5 * (ri + le), aa, bo, min(float(r[i]) + thickness_m, aa, bo)))
-    first = rows[0]
-    rows.insert(0, (st.z_bottom - thickness_m, first[1], first[2], first[3], first[4]))
-    return Stations.from_rows(rows)
-
-
 def simulation_wall_mesh(container: Container, thickness_m: float) -> tuple[FloatArray, NDArray[np.int64]]:
     """Closed wall of the simulated container: the catalogue cavity inside a thickened outer hull."""
-    return shell_mesh(container.inner_stations, thick_outer_stations(container, thickness_m))
-
-
-def simulation_outer_vertices(container: Container, thickness_m: float) -> FloatArray:
-    v, _ = stack_mesh(thick_outer_stations(container, thickness_m))
-    return v
+    return shell_mesh(container.inner_stations, thickened_outer_stations(container, thickness_m))
 
 
 def floor_mesh(lay: SceneLayout, size_m: tuple[float, float] = (0.6, 0.3), thickness_m: float = 0.02
