@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import qmc
 
+from labpour.core.containers import get_container
 from labpour.planner.sim.engine import engine_version, run_pour_subprocess
 from labpour.planner.sim.scene import PourSpec
 
@@ -72,11 +73,12 @@ class ContainerDesign:
 # spill term keeps away from them. Bottle holds reach 4 s (the paper: 1.8 s): 24 pilot pours with holds up to 1.8 s
 # delivered at most 28 mL without a gush (spill 1-3 mL), all others spilled 20-380 mL; the longer holds let the
 # planner deliver 30-60 mL by holding just past the angle where the flow starts rather than by tipping further.
+# The offsets live in the catalogue (``pour_landing_offset_m``), where the twin reads them too.
 DESIGNS = {
     "Cell_Flask_160mL": ContainerDesign("Cell_Flask_160mL", Range(15, 145), Range(2, 50), Range(0.2, 1.8),
-                                        10.0, 0.0025, 0.004),
+                                        10.0, 0.0025, get_container("Cell_Flask_160mL").pour_landing_offset_m),
     "Gibco_500mL": ContainerDesign("Gibco_500mL", Range(50, 500), Range(20, 90), Range(0.2, 4.0),
-                                   15.0, 0.003, 0.012),
+                                   15.0, 0.003, get_container("Gibco_500mL").pour_landing_offset_m),
 }
 
 
