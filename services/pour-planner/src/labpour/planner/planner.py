@@ -69,12 +69,12 @@ class PairModel:
         scale = max(1.0, float(self.box.high[0]))
         # What leaves the container and what misses the receiver each grow with every input; the received volume
         # does not (a steeper or longer pour throws the stream past a narrow opening), so it is their difference.
-        self.poured = MonotoneSurface(self.box, static, scale).fit(x, sl.received_ml + sl.spilled_ml)
+        poured = sl.received_ml + sl.spilled_ml
+        self.poured = MonotoneSurface(self.box, static, scale).fit(x, poured)
         self.spill = MonotoneSurface(self.box, static, scale).fit(x, sl.spilled_ml)
         # No plan is predicted to spill a smaller share of what it pours than any simulation of this pair that poured
         # did (the bottle's stream always wets the outside of its neck: 4-10 % of a gentle pour); the fitted surface
         # alone reaches zero below the data.
-        poured = sl.received_ml + sl.spilled_ml
         pouring = poured >= 10 * sl.particle_volume_ml
         self.min_spill_share = float((sl.spilled_ml[pouring] / poured[pouring]).min()) if pouring.any() else 0.0
         recv_fit, _ = self.predict_rows(x)
@@ -100,20 +100,15 @@ class PairModel:
         x = np.column_stack([np.full(np.size(angle), start), np.ravel(angle), np.ravel(hold)])
         return self.predict_rows(x)
 
-    def nearest_row(self, start: float, angle: float, hold: float) -> int:
-        """Pool row of the simulated pour nearest to a plan (in the unit cube of the covered ranges)."""
-        u = self.box.unit(np.array([start, angle, hold]))[0]
-        d = np.linalg.norm(self.box.unit(self.sl.inputs) - u, axis=1)
-        return self.sl.rows[int(np.argmin(d))]
-
-    def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float]:
-        """(count, residual std, distance of the nearest) of the pool pours nearest to a plan."""
+    def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float, int]:
+        """(count, residual std, distance of the nearest, pool row of the nearest) of the pool pours nearest to
+        a plan, in the unit cube of the covered ranges."""
         u = self.box.unit(np.array([start, angle, hold]))[0]
         d = np.linalg.norm(self.box.unit(self.sl.inputs) - u, axis=1)
         k = min(NEIGHBOURS, len(d))
         idx = np.argsort(d)[:k]
         std = float(np.sqrt(np.mean(self.residual[idx] ** 2)))
-        return k, max(std, self.sl.particle_volume_ml), float(d[idx[0]])
+        return k, max(std, self.sl.particle_volume_ml), float(d[idx[0]]), self.sl.rows[int(idx[0])]
 
     def check_start(self, start: float) -> None:
         lo, hi = float(self.box.low[0]), float(self.box.high[0])
@@ -123,7 +118,7 @@ class PairModel:
 
     def _finish(self, method: str, start: float, target: float, angle: float, hold: float, recv: float,
                 spill: float, cost: float, sim_start: float, row: int | None) -> Plan:
-        k, std, nearest = self.neighbourhood(start, angle, hold)
+        k, std, nearest, nearest_row = self.neighbourhood(start, angle, hold)
         warnings = []
         span = self.box.high - self.box.low
         u = self.box.unit(np.array([start, angle, hold]))[0]
@@ -142,7 +137,7 @@ class PairModel:
             warnings.append(f"the closest plan found delivers {recv:.1f} mL, not {target:g} mL")
         return Plan(method, start, target, float(angle), float(hold), self.speed, float(recv), float(spill),
                     float(cost), max(0.0, recv - 2 * std), recv + 2 * std, std, k, sim_start, near, warnings,
-                    row if row is not None else self.nearest_row(start, angle, hold))
+                    row if row is not None else nearest_row)
 
     def plan_surface(self, start: float, target: float, max_spill: float | None) -> Plan:
         self.check_start(start)
