@@ -338,20 +338,20 @@ class Cell:
         offset = source.pour_landing_offset_m or 0.0
         return centre + UP * clearance_m - self.pour_direction(receiver) * offset
 
+    def pour_axis(self, receiver: CellObject) -> np.ndarray:
+        """Axis a pour into ``receiver`` rotates about: its location's approach (the holder's if it has none)."""
+        return self.locations.get(receiver.location, self.locations["flask_holder"]).approach
+
     def pour_direction(self, receiver: CellObject) -> np.ndarray:
-        """Horizontal direction a pour into ``receiver`` tips the opening to (about its location's approach)."""
-        loc = self.locations.get(receiver.location, self.locations["flask_holder"])
-        return np.cross(loc.approach, UP)
+        """Horizontal direction a pour into ``receiver`` tips the opening to (about ``pour_axis``)."""
+        return np.cross(self.pour_axis(receiver), UP)
 
     def pour_start_tcp(self, source: CellObject, receiver: CellObject, clearance_m: float = 0.01) -> list[float]:
         """TCP pose with ``source`` at its catalogue pour-start tilt, exit point at ``pour_exit_point``."""
         assert source.container is not None
-        loc = self.locations[receiver.location]
         tilt = source.container.pour_start_tilt_rad
-        # The container tilts about its y axis (the approach direction), its opening moving to +x.
-        y = loc.approach
-        x = np.cross(y, UP)
-        upright = np.column_stack([x, y, UP])
+        # The container tilts about its y axis (the pour axis), its opening moving to +x (the pour direction).
+        upright = np.column_stack([self.pour_direction(receiver), self.pour_axis(receiver), UP])
         rot = upright @ pin.exp3(np.array([0.0, tilt, 0.0]))
         exit_c = source.container.liquid_exit_point(tilt)
         origin = self.pour_exit_point(source.container, receiver, clearance_m) - rot @ exit_c
@@ -622,7 +622,7 @@ class Cell:
                 pour_details[container][where] = {
                     "tcp_pose": [round(v, 6) for v in tcp],
                     "exit_point": [round(float(v), 6) for v in exit_point],
-                    "rotation_axis": [round(float(v), 6) for v in self.locations[receiver.location].approach],
+                    "rotation_axis": [round(float(v), 6) for v in self.pour_axis(receiver)],
                     "start_tilt_rad": probe.container.pour_start_tilt_rad,  # type: ignore[union-attr]
                 }
         return {

@@ -366,8 +366,7 @@ class Twin:
             clearance = 0.08 if dst.container is None else 0.01
             assert src.container is not None
             cell_exit = self.cell.pour_exit_point(src.container, dst, clearance)
-            cell_axis = self.cell.locations[dst.location].approach if dst.location in self.cell.locations \
-                else self.cell.locations["flask_holder"].approach
+            cell_axis = self.cell.pour_axis(dst)
             grasp_c = self.cell.grasp_point(src.container_name)
         assert src.container is not None
         plan_axis = np.asarray(traj.rotation_axis, dtype=float)
@@ -488,8 +487,8 @@ class Twin:
         with self.cell.lock:
             start = pose_to_se3(self.cell.pour_start_tcp(src, dst, 0.08))
             tilt0 = src.container.pour_start_tilt_rad
-        loc = self.cell.locations[dst.location]
-        # Rotate about the exit point, about the approach axis (the container's tilt axis).
+        axis = self.cell.pour_axis(dst)
+        # Rotate about the exit point, about the pour axis (the container's tilt axis).
         with self.cell.lock:
             cont0 = start * pin.SE3(R_TOOL_CONTAINER.T, self.cell.grasp_point(src.container_name)).inverse()
         exit_w = cont0.act(src.container.liquid_exit_point(tilt0))
@@ -501,7 +500,7 @@ class Twin:
         steps = max(1, int(t_rot / CONTROL_PERIOD_S))
         for i in range(steps + 1):
             ang = sweep * i / steps
-            rot = pin.SE3(pin.exp3(loc.approach * ang), np.zeros(3))
+            rot = pin.SE3(pin.exp3(axis * ang), np.zeros(3))
             about = pin.SE3(np.eye(3), exit_w) * rot * pin.SE3(np.eye(3), -exit_w)
             samples.append(se3_to_pose(about * start))
         params = self._pour_parameters(src.container_name)
