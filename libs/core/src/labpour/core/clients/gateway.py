@@ -38,11 +38,15 @@ def devices() -> Call[Any]:
     return Call("GET", "/devices", parse_json)
 
 
-def camera(target: str | None = None, *, depth: bool = False) -> Call[bytes]:
+def _camera_params(target: str | None, depth: bool) -> dict[str, Any]:
     params: dict[str, Any] = {"depth": str(depth).lower()}
     if target:
         params["target"] = target
-    return Call("GET", "/camera", parse_bytes, params=params)
+    return params
+
+
+def camera(target: str | None = None, *, depth: bool = False) -> Call[bytes]:
+    return Call("GET", "/camera", parse_bytes, params=_camera_params(target, depth))
 
 
 @dataclass(frozen=True)
@@ -85,10 +89,7 @@ def parse_camera_view(reply: httpx.Response) -> CameraView:
 
 def camera_view(target: str | None = None, *, depth: bool = False) -> Call[CameraView]:
     """``GET /camera`` with the reply's headers read: the image's intrinsics and the twin's annotations."""
-    params: dict[str, Any] = {"depth": str(depth).lower()}
-    if target:
-        params["target"] = target
-    return Call("GET", "/camera", parse_camera_view, params=params)
+    return Call("GET", "/camera", parse_camera_view, params=_camera_params(target, depth))
 
 
 def protective_stop() -> Call[Any]:
