@@ -21,7 +21,6 @@ from typing import Any
 from labpour.planner.planner import Planner, PlanningError
 from labpour.planner.pool import Pool, shipped_pool_dir
 from labpour.planner.sim.engine import run_pour_subprocess
-from labpour.planner.sim.scene import PourSpec
 from labpour.planner.sim.sweep import DESIGNS
 
 SPILL_FREE_ML = 1.0
@@ -51,10 +50,8 @@ def requests(planner: Planner, n: int, method: str, seed: int = 5) -> list[dict[
 
 
 def simulate(req: dict[str, Any], cache: Path) -> dict[str, Any]:
-    d = DESIGNS[req["container"]]
-    spec = PourSpec(req["container"], req["receiver"], req["start_ml"], req["speed_deg_s"], req["angle_deg"],
-                    req["hold_s"], particle_radius_m=d.particle_radius_m, max_angle_deg=d.stop_angle_deg.high,
-                    landing_offset_m=d.landing_offset_m)
+    spec = DESIGNS[req["container"]].spec(req["receiver"], req["start_ml"], req["speed_deg_s"], req["angle_deg"],
+                                          req["hold_s"])
     rec = run_pour_subprocess(spec, cache_root=cache)
     return {**req, "received_ml": rec["received_ml"], "spilled_ml": rec["spilled_ml"], "wall_s": rec["wall_s"]}
 

@@ -60,6 +60,15 @@ class ContainerDesign:
     particle_radius_m: float
     landing_offset_m: float | None  # None: the geometric rule in labpour.planner.sim.scene
 
+    def spec(self, receiver: str, start_volume_ml: float, angular_speed_deg_s: float, stop_angle_deg: float,
+             hold_s: float, particle_radius_m: float | None = None, map_cell_radii: float | None = None) -> PourSpec:
+        """One pour in this container's pool scene (its particle size, receiver placement and angle range)."""
+        return PourSpec(container=self.container, receiver=receiver, start_volume_ml=start_volume_ml,
+                        angular_speed_deg_s=angular_speed_deg_s, stop_angle_deg=stop_angle_deg, hold_s=hold_s,
+                        particle_radius_m=particle_radius_m or self.particle_radius_m,
+                        max_angle_deg=self.stop_angle_deg.high, landing_offset_m=self.landing_offset_m,
+                        **({"map_cell_radii": map_cell_radii} if map_cell_radii else {}))
+
 
 # The paper's ranges: flask start 15-145 mL, stop 2-50 deg; bottle start 50-500 mL, stop 20-90 deg; hold 0.2-1.8 s.
 # Ours are the paper's except the bottle's holds (below).
@@ -118,17 +127,9 @@ def design(config: SweepConfig) -> list[PourSpec]:
         u = sobol.random_base2(m)[: config.per_container]
         specs = []
         for row in u:
-            specs.append(PourSpec(
-                container=name, receiver=config.receiver,
-                start_volume_ml=d.start_volume_ml.at(row[0], 1.0),
-                angular_speed_deg_s=config.angular_speed_deg_s or d.angular_speed_deg_s,
-                stop_angle_deg=d.stop_angle_deg.at(row[1], 0.5),
-                hold_s=d.hold_s.at(row[2], 0.1),
-                particle_radius_m=config.particle_radius_m or d.particle_radius_m,
-                max_angle_deg=d.stop_angle_deg.high,
-                landing_offset_m=d.landing_offset_m,
-                **({"map_cell_radii": config.map_cell_radii} if config.map_cell_radii else {}),
-            ))
+            specs.append(d.spec(config.receiver, d.start_volume_ml.at(row[0], 1.0),
+                                config.angular_speed_deg_s or d.angular_speed_deg_s, d.stop_angle_deg.at(row[1], 0.5),
+                                d.hold_s.at(row[2], 0.1), config.particle_radius_m, config.map_cell_radii))
         per.append(specs)
     out: list[PourSpec] = []
     seen: set[tuple[Any, ...]] = set()
