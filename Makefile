@@ -58,7 +58,8 @@ vision-retrain: venv
 
 # Extend the SPlisHSPlasH pour pool and export it into the planner package (docs/planner.md).
 planner-pool: venv
-	nice -n 10 $(PY) -m labpour.planner.sim.sweep run --out var/planner/pool --workers 2
+	nice -n 10 $(PY) -m labpour.planner.sim.sweep run --out var/planner/pool --workers 2 \
+		--continue-from services/pour-planner/src/labpour/planner/data/pool
 	$(PY) -m labpour.planner.sim.sweep export --out var/planner/pool --to services/pour-planner/src/labpour/planner/data/pool
 
 # The planner's figures (cost maps, spill vs received, leave-one-out, exit-point drift) from the shipped pool.

@@ -33,6 +33,7 @@ import numpy as np
 from scipy.stats import qmc
 
 from labpour.core.containers import get_container
+from labpour.planner.pool import Pool
 from labpour.planner.sim.engine import engine_version, run_pour_subprocess
 from labpour.planner.sim.scene import PourSpec
 
@@ -256,6 +257,26 @@ class Sweep:
         (self.out / "manifest.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
         return manifest
 
+    def continue_from(self, pool_dir: Path) -> int:
+        """Seed the results file with an exported pool's pours (``pours.csv`` and ``curves.npz``) that it lacks,
+        so a sweep continues the shipped pool on a machine that never ran the sweep. Returns how many were added."""
+        pool = Pool.load(pool_dir)
+        done = {record_key(r) for r in read_records(self.results)}
+        added = 0
+        for i, row in enumerate(pool.rows):
+            rec: dict[str, Any] = {k: (int(v) if k in ("particles", "threads") else v) for k, v in row.items()}
+            if record_key(rec) in done:
+                continue
+            curve = pool.curve(i)
+            rec["curve_t_s"] = curve[0].tolist() if curve else []
+            rec["curve_received_ml"] = curve[1].tolist() if curve else []
+            rec["continued_from"] = pool_dir.as_posix()
+            self._store(rec)
+            done.add(record_key(rec))
+            added += 1
+        self.log(f"sweep: {added} pours taken over from {pool_dir.as_posix()} ({len(pool.rows)} rows there)")
+        return added
+
     def run(self, limit: int | None = None) -> int:
         todo, already = self.pending(limit)
         total = already + len(todo)
@@ -335,6 +356,8 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--particle-radius", type=float, default=None, help="override (m), for quick coarse sweeps")
     run.add_argument("--angular-speed", type=float, default=None, help="override (deg/s)")
     run.add_argument("--map-cell-radii", type=float, default=None, help="override: volume-map cell in radii")
+    run.add_argument("--continue-from", type=Path, default=None, metavar="POOL_DIR",
+                     help="first take over the pours of an exported pool (e.g. the shipped one) that --out lacks")
     ex = sub.add_parser("export", help="write the shippable pool (CSV + compressed curves + manifest)")
     ex.add_argument("--out", type=Path, default=Path("var/planner/pool"))
     ex.add_argument("--to", type=Path, required=True)
@@ -343,7 +366,10 @@ def main(argv: list[str] | None = None) -> None:
         cfg = SweepConfig(containers=tuple(c for c in args.containers.split(",") if c),
                           per_container=args.per_container, particle_radius_m=args.particle_radius,
                           angular_speed_deg_s=args.angular_speed, map_cell_radii=args.map_cell_radii)
-        Sweep(args.out, cfg, workers=args.workers, ray_address=args.ray).run(limit=args.limit)
+        sweep = Sweep(args.out, cfg, workers=args.workers, ray_address=args.ray)
+        if args.continue_from is not None:
+            sweep.continue_from(args.continue_from)
+        sweep.run(limit=args.limit)
     else:
         m = export(args.out, args.to)
         print(json.dumps({"rows": m["shipped_rows"], "to": str(args.to)}))
