@@ -10,7 +10,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from labpour.core.containers import get_container
-from labpour.gateway.calibrate_pour import load_pool, replay_all, rmse, simulated_rim_drop_m
+from labpour.gateway.calibrate_pour import load_pool, replay_all, rmse, scene_of, simulated_rim_drop_m
 from labpour.gateway.pour import PourParameters, calibration
 
 from .conftest import pour_plan, run
@@ -68,6 +68,13 @@ def test_calibration_file_records_its_pool_and_rows() -> None:
         assert entry["rows_fitted"] == len(entry["fitted_rows"]) > 0 and entry["rows_held_out"] > 0
         assert set(entry["parameters"]) <= names
         assert PourParameters.nominal(container) != PourParameters()  # the fitted values are used
+        # the scene it was fitted in is the pool's: same receiver, landing offset and rim height
+        pool = load_pool(POOL)
+        sample = next(p for p in pool.pours if p.container == container)
+        drop, offset = scene_of(pool, sample)
+        assert entry["scene"]["receiver"] == sample.receiver
+        assert entry["scene"]["rim_drop_m"] == pytest.approx(drop, abs=1e-6)
+        assert entry["scene"]["landing_offset_m"] == pytest.approx(offset, abs=1e-9)
 
 
 def test_per_pour_randomisation_is_drawn_around_the_calibrated_values() -> None:
@@ -83,7 +90,8 @@ def test_per_pour_randomisation_is_drawn_around_the_calibrated_values() -> None:
 
 def test_pour_starts_follow_the_landing_rule(client: TestClient) -> None:
     """GET /cell's pour start puts the exit point the landing offset short of the receiver's opening centre
-    (along the pour direction, horizontal and perpendicular to the rotation axis), 10 mm above it."""
+    (along the pour direction, horizontal and perpendicular to the rotation axis), as high above it as the
+    rim lay below the exit point in the simulations the twin's pour model was calibrated against."""
     cell = client.get("/cell").json()
     twin = client.app.state.gateway.twin  # type: ignore[attr-defined]
     opening = twin.cell.opening_at("Cell_Flask_160mL", "flask_holder")
@@ -91,7 +99,8 @@ def test_pour_starts_follow_the_landing_rule(client: TestClient) -> None:
         start = cell["pour_start"][container]["flask_holder"]
         exit_point, axis = np.array(start["exit_point"]), np.array(start["rotation_axis"])
         towards_opening = opening - exit_point
-        assert towards_opening[2] == pytest.approx(-0.01, abs=1e-6)
+        scene = calibration()["containers"][container]["scene"]
+        assert towards_opening[2] == pytest.approx(-scene["rim_drop_m"], abs=1e-6)
         horizontal = towards_opening[:2]
         assert np.linalg.norm(horizontal) == pytest.approx(get_container(container).pour_landing_offset_m, abs=1e-6)
         assert abs(float(horizontal @ axis[:2])) < 1e-6  # along the pour direction, not the axis
@@ -107,4 +116,6 @@ def test_a_bottle_tilted_past_90_degrees_pours_into_the_flask_not_behind_the_lip
     ex = run(client, {"kind": "pour", "plan": plan, "source": "media_bottle", "receiver": "flask_1"})
     assert ex["status"] == "succeeded", ex["error"]
     assert ex["result"]["max_tilt_deg"] > 95.0
-    assert ex["poured_ml"] > 10.0 and ex["poured_ml"] > 3 * ex["spilled_ml"]
+    # The pool's bottle pours near 25° from about 385 mL received 40 mL and spilled 26 mL (thrown backwards,
+    # nearly all of it would spill).
+    assert ex["poured_ml"] > 10.0 and ex["poured_ml"] > ex["spilled_ml"]

@@ -226,6 +226,9 @@ def write_calibration(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], p
         for split in ("fitted", "held_out"):
             for what in ("poured", "received"):
                 lines.append(f"rmse_{what}_{split}_ml = {fit['after'][split][f'rmse_{what}_ml']:.3f}")
+        # The scene the model was fitted in: the twin pours from the same height over the same receiver.
+        lines += [f"[containers.{container}.scene]", f'receiver = "{fit["receiver"]}"',
+                  f"rim_drop_m = {fit['rim_drop_m']:.6f}", f"landing_offset_m = {fit['landing_offset_m']:.6f}"]
         lines.append(f"[containers.{container}.parameters]")
         p = fit["params"]
         lines += [f"{f.name} = {getattr(p, f.name):.6g}" for f in fields(p)]
@@ -310,6 +313,7 @@ def main(argv: list[str] | None = None) -> None:
         sample = next(p for p in pool.pours if p.container == container)
         drop, offset = scene_of(pool, sample)
         fits[container] = {"start": start, "params": params, "fit": info, "rim_drop_m": drop,
+                           "receiver": sample.receiver,
                            "landing_offset_m": offset, "before": evaluate(pool, container, start),
                            "after": evaluate(pool, container, params),
                            "fitted_rows": [p.row for p in pool.pours if p.container == container and not p.held_out]}

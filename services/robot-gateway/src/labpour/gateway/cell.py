@@ -23,7 +23,7 @@ import pybullet as pb
 from labpour.core.containers import Container, get_container
 from labpour.gateway.kinematics import UR5eKinematics, se3_to_pose
 from labpour.gateway.motion import TwinError
-from labpour.gateway.pour import PourModel, PourParameters
+from labpour.gateway.pour import PourModel, PourParameters, calibrated_rim_drop_m
 from labpour.gateway.robot import Robot
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -31,6 +31,8 @@ UP = np.array([0.0, 0.0, 1.0])
 # (horizontal grasp: the container's tilt axis is the tool's approach axis, so wrist 3 tilts it).
 R_TOOL_CONTAINER = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 COLLISION_MARGIN_M = 0.003  # penetration tolerated before a contact counts (resting contacts)
+DEFAULT_POUR_CLEARANCE_M = 0.01  # exit point over a receiver's opening where no calibrated scene says otherwise
+WASTE_CLEARANCE_M = 0.08
 CHECKED_LINKS = ("link1", "link2", "link3", "link4", "link5", "link6", "gripper_body")
 
 
@@ -328,12 +330,25 @@ class Cell:
         op = receiver.container.opening
         return pose.act(np.array(op.centre)), float(op.radius)
 
-    def pour_exit_point(self, source: Container, receiver: CellObject, clearance_m: float = 0.01) -> np.ndarray:
+    def pour_clearance_m(self, source: Container, receiver: CellObject) -> float:
+        """How high the exit point starts above the receiver's opening.
+
+        A container receiver: as high as in the particle simulations the pour model was calibrated against
+        (the planner's plans assume that scene), else 10 mm. The waste funnel: 80 mm (its wide mouth)."""
+        if receiver.container is None:
+            return WASTE_CLEARANCE_M
+        drop = calibrated_rim_drop_m(source.name, receiver.container_name)
+        return DEFAULT_POUR_CLEARANCE_M if drop is None else drop
+
+    def pour_exit_point(self, source: Container, receiver: CellObject, clearance_m: float | None = None) -> np.ndarray:
         """Where a pour of ``source`` into ``receiver`` starts its exit point (world).
 
         The landing rule: the receiver's opening centre lies the source's ``pour_landing_offset_m`` beyond
-        the exit point along the pour direction (0 where not measured), ``clearance_m`` below it.
+        the exit point along the pour direction (0 where not measured), ``clearance_m`` below it
+        (default ``pour_clearance_m``).
         """
+        if clearance_m is None:
+            clearance_m = self.pour_clearance_m(source, receiver)
         centre, _ = self.receiver_opening(receiver)
         offset = source.pour_landing_offset_m or 0.0
         return centre + UP * clearance_m - self.pour_direction(receiver) * offset
@@ -346,7 +361,7 @@ class Cell:
         """Horizontal direction a pour into ``receiver`` tips the opening to (about ``pour_axis``)."""
         return np.cross(self.pour_axis(receiver), UP)
 
-    def pour_start_tcp(self, source: CellObject, receiver: CellObject, clearance_m: float = 0.01) -> list[float]:
+    def pour_start_tcp(self, source: CellObject, receiver: CellObject, clearance_m: float | None = None) -> list[float]:
         """TCP pose with ``source`` at its catalogue pour-start tilt, exit point at ``pour_exit_point``."""
         assert source.container is not None
         tilt = source.container.pour_start_tilt_rad
@@ -614,10 +629,9 @@ class Cell:
             probe = CellObject("_src", container, get_container(container), "gripper", capped=False)
             pour_starts[container] = {}
             pour_details[container] = {}
-            for where, receiver, clearance in (("flask_holder", holder_receiver, 0.01),
-                                               ("waste", self.objects["waste"], 0.08)):
-                tcp = self.pour_start_tcp(probe, receiver, clearance)
-                exit_point = self.pour_exit_point(probe.container, receiver, clearance)  # type: ignore[arg-type]
+            for where, receiver in (("flask_holder", holder_receiver), ("waste", self.objects["waste"])):
+                tcp = self.pour_start_tcp(probe, receiver)
+                exit_point = self.pour_exit_point(probe.container, receiver)  # type: ignore[arg-type]
                 pour_starts[container][where] = [round(v, 6) for v in tcp]
                 pour_details[container][where] = {
                     "tcp_pose": [round(v, 6) for v in tcp],

@@ -86,6 +86,15 @@ def calibration() -> dict[str, Any]:
     return tomllib.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
 
 
+def calibrated_rim_drop_m(container: str, receiver: str) -> float | None:
+    """How far below the exit point the receiver's rim lay in the simulations the model of ``container`` was
+    fitted to, when those poured into ``receiver``; None when it was not calibrated for that pair."""
+    scene = calibration().get("containers", {}).get(container, {}).get("scene", {})
+    if scene.get("receiver") != receiver or "rim_drop_m" not in scene:
+        return None
+    return float(scene["rim_drop_m"])
+
+
 @lru_cache(maxsize=32)
 def container_tables(name: str) -> tuple[np.ndarray, list[list[float]], np.ndarray]:
     """Over ``TILT_GRID``: retained volume (mL); per tilt the excess volume (mL) standing at each head of

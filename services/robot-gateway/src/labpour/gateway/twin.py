@@ -356,16 +356,15 @@ class Twin:
 
         The plan's tool path is a rigid motion ΔT(t) = P(t)·P(0)⁻¹ (a rotation about the exit point);
         the twin carries it over to the cell (exit point where the landing rule puts it, the receiver's
-        opening centre the source's landing offset beyond it and 10 mm below; axis along the receiver
+        opening centre the source's landing offset beyond it and ``Cell.pour_clearance_m`` below; axis along the receiver
         location's approach), applies it to the container placed there at the catalogue start
         tilt, and grips the container at its own grasp point.
         """
         traj = job.plan.trajectory
         with self.cell.lock:
             dst = self.cell.objects[job.receiver]
-            clearance = 0.08 if dst.container is None else 0.01
             assert src.container is not None
-            cell_exit = self.cell.pour_exit_point(src.container, dst, clearance)
+            cell_exit = self.cell.pour_exit_point(src.container, dst)
             cell_axis = self.cell.pour_axis(dst)
             grasp_c = self.cell.grasp_point(src.container_name)
         assert src.container is not None
@@ -485,7 +484,7 @@ class Twin:
         src, dst, was_held, home_location = self._take_open_source(job.source, job.receiver, log)
         assert src.container is not None
         with self.cell.lock:
-            start = pose_to_se3(self.cell.pour_start_tcp(src, dst, 0.08))
+            start = pose_to_se3(self.cell.pour_start_tcp(src, dst))
             tilt0 = src.container.pour_start_tilt_rad
         axis = self.cell.pour_axis(dst)
         # Rotate about the exit point, about the pour axis (the container's tilt axis).
