@@ -23,8 +23,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from labpour.core.contracts.planner import UR_CONTROLLER_RATE_HZ as CONTROLLER_RATE_HZ
+from labpour.core.contracts.planner import PourProfile
+
 FloatArray = NDArray[np.float64]
-CONTROLLER_RATE_HZ = 500.0  # UR e-Series controller
+__all__ = ["CONTROLLER_RATE_HZ", "PourProfile"]  # re-exported: the planner's modules import them from here
 
 
 @dataclass(frozen=True)
@@ -62,51 +65,6 @@ def tcp_offset(theta: FloatArray | float, grip: GripGeometry) -> FloatArray:
     u = c * start[0] + s * start[1]
     w = -s * start[0] + c * start[1]
     return np.stack([u + cor[0], w + cor[1]], axis=-1)
-
-
-@dataclass(frozen=True)
-class PourProfile:
-    """Rotate at ω to θ_stop, hold t_stop, rotate back at ω (constant speed, as the paper's pours)."""
-
-    angular_speed_rad_s: float
-    stop_angle_rad: float
-    hold_s: float
-
-    def __post_init__(self) -> None:
-        if self.angular_speed_rad_s <= 0 or self.stop_angle_rad <= 0 or self.hold_s < 0:
-            raise ValueError("angular speed and stop angle must be positive, hold non-negative")
-
-    @property
-    def ramp_s(self) -> float:
-        return self.stop_angle_rad / self.angular_speed_rad_s
-
-    @property
-    def duration_s(self) -> float:
-        return 2.0 * self.ramp_s + self.hold_s
-
-    def angle(self, t: FloatArray | float) -> FloatArray:
-        t = np.asarray(t, dtype=np.float64)
-        up = self.angular_speed_rad_s * t
-        down = self.stop_angle_rad - self.angular_speed_rad_s * (t - self.ramp_s - self.hold_s)
-        return np.clip(np.minimum(np.minimum(up, self.stop_angle_rad), down), 0.0, self.stop_angle_rad)
-
-    def angular_velocity(self, t: FloatArray | float) -> FloatArray:
-        t = np.asarray(t, dtype=np.float64)
-        w = self.angular_speed_rad_s
-        return np.where(t < 0, 0.0, np.where(t < self.ramp_s, w, np.where(t < self.ramp_s + self.hold_s, 0.0,
-                                                                    np.where(t < self.duration_s, -w, 0.0))))
-
-    def sample_times(self, rate_hz: float = CONTROLLER_RATE_HZ) -> FloatArray:
-        n = int(math.floor(self.duration_s * rate_hz + 1e-9))
-        t = np.arange(n + 1) / rate_hz
-        return t if math.isclose(t[-1], self.duration_s, abs_tol=1e-12) else np.append(t, self.duration_s)
-
-    def waypoint_times(self, max_step_rad: float = math.radians(2.0)) -> FloatArray:
-        """Few times that keep every segment at constant speed: the ramps cut into ≤ max_step_rad pieces."""
-        n = max(1, math.ceil(self.stop_angle_rad / max_step_rad))
-        up = np.linspace(0.0, self.ramp_s, n + 1)
-        down = self.ramp_s + self.hold_s + up
-        return np.concatenate([up, down]) if self.hold_s > 0 else np.concatenate([up, down[1:]])
 
 
 @dataclass(frozen=True)

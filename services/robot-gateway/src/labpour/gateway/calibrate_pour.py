@@ -33,6 +33,7 @@ from scipy.optimize import minimize, minimize_scalar
 
 from labpour.core.containers import get_container, tilt_rotation
 from labpour.core.containers.pour_scene import receiver_rim_drop_m
+from labpour.core.contracts.planner import PourProfile
 from labpour.gateway.pour import PourModel, PourParameters
 
 # The planner's receiver rule (docs/planner.md "Receiver rule"; PourSpec's defaults): the simulated walls
@@ -107,18 +108,6 @@ def simulated_rim_drop_m(container: str, receiver: str, particle_radius_m: float
                                landing_offset_m, max_angle_deg, SIM_CLEARANCE_M)
 
 
-def tilt_profile(pour: PoolPour, t: float) -> float:
-    """Pour angle θ(t) (rad): rotate at ω to θ_stop, hold, rotate back at ω."""
-    w = math.radians(pour.angular_speed_deg_s)
-    stop = math.radians(pour.stop_angle_deg)
-    t_up = stop / w
-    if t < t_up:
-        return w * t
-    if t < t_up + pour.hold_s:
-        return stop
-    return max(stop - w * (t - t_up - pour.hold_s), 0.0)
-
-
 @dataclass(frozen=True)
 class Replay:
     left_ml: float
@@ -134,11 +123,11 @@ def replay(pour: PoolPour, params: PourParameters, rim_drop_m: float, landing_of
     exit0 = model.exit_point(tilt0)
     centre = np.array([landing_offset_m, 0.0, -rim_drop_m])
     pour_dir = np.array([1.0, 0.0, 0.0])
-    w = math.radians(pour.angular_speed_deg_s)
-    end = 2 * math.radians(pour.stop_angle_deg) / w + pour.hold_s + REPLAY_AFTER_S
+    profile = PourProfile.from_degrees(pour.angular_speed_deg_s, pour.stop_angle_deg, pour.hold_s)
+    end = profile.duration_s + REPLAY_AFTER_S
     volume, left, received = pour.start_volume_ml, 0.0, 0.0
     for k in range(int(math.ceil(end / REPLAY_DT_S))):
-        tilt = tilt0 + tilt_profile(pour, (k + 0.5) * REPLAY_DT_S)
+        tilt = tilt0 + float(profile.angle((k + 0.5) * REPLAY_DT_S))
         if volume <= model.retained_ml(tilt):
             continue
         exit_world = tilt_rotation(tilt) @ (model.exit_point(tilt) - exit0)

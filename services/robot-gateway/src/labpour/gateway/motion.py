@@ -14,9 +14,10 @@ from collections.abc import Callable
 import numpy as np
 import pinocchio as pin
 
+from labpour.core.contracts.planner import UR_CONTROLLER_RATE_HZ
 from labpour.gateway.kinematics import pose_to_se3, se3_to_pose
 
-CONTROL_PERIOD_S = 0.002  # UR e-Series: 500 Hz
+CONTROL_PERIOD_S = 1.0 / UR_CONTROLLER_RATE_HZ
 SET_POINT_EVERY = 10  # Cartesian paths: inverse kinematics every 10 controller steps (50 Hz)
 
 

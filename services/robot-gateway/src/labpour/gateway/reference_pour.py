@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from labpour.core.contracts.planner import UR_CONTROLLER_RATE_HZ, PourProfile
+
 
 def _rotation_about(point: np.ndarray, axis: np.ndarray, angle: float) -> pin.SE3:
     rot = pin.exp3(axis * angle)
@@ -36,21 +38,17 @@ def reference_plan(cell: dict[str, Any], *, container: str = "Gibco_500mL", stop
     exit_point = np.array(start["exit_point"])
     axis = np.array(start["rotation_axis"])
     centre = p0.translation if wrist_only else exit_point
-    t_rot = stop_deg / speed_deg_s
-    duration = 2 * t_rot + hold_s
+    profile = PourProfile.from_degrees(speed_deg_s, stop_deg, hold_s)
+    duration = profile.duration_s
     waypoints = []
     for t in np.arange(0.0, duration + 1e-9, waypoint_step_s):
-        if t <= t_rot:
-            angle = speed_deg_s * t
-        elif t <= t_rot + hold_s:
-            angle = stop_deg
-        else:
-            angle = max(stop_deg - speed_deg_s * (t - t_rot - hold_s), 0.0)
-        pose = _rotation_about(centre, axis, math.radians(angle)) * p0
+        angle_rad = float(profile.angle(t))
+        angle = math.degrees(angle_rad)
+        pose = _rotation_about(centre, axis, angle_rad) * p0
         waypoints.append({"t_s": round(float(t), 4), "angle_deg": angle, "tcp_pose": _se3_pose(pose)})
     trajectory = {"frame": "base", "start_tcp_pose": start["tcp_pose"], "exit_point": list(exit_point),
                   "rotation_axis": list(axis), "angular_speed_deg_s": speed_deg_s, "stop_angle_deg": stop_deg,
-                  "hold_s": hold_s, "duration_s": duration, "controller_rate_hz": 500.0, "waypoints": waypoints}
+                  "hold_s": hold_s, "duration_s": duration, "controller_rate_hz": UR_CONTROLLER_RATE_HZ, "waypoints": waypoints}
     return {"container": container, "receiver": "Cell_Flask_160mL", "method": "surface", "start_volume_ml": 400.0,
             "target_volume_ml": 30.0, "stop_angle_deg": stop_deg, "stop_time_s": hold_s,
             "angular_speed_deg_s": speed_deg_s, "predicted_received_ml": 30.0, "predicted_spill_ml": 0.0,

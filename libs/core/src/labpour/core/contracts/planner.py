@@ -2,13 +2,70 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel, Field
 
 from labpour.core.contracts.common import Pose6, Vec3
 
 DEFAULT_RECEIVER = "Cell_Flask_160mL"
+UR_CONTROLLER_RATE_HZ = 500.0  # UR e-Series controller: the rate trajectories are sampled and executed at
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PourProfile:
+    """The pour angle θ over time: rotate at ω to θ_stop, hold t_stop, rotate back at ω (constant speed, as the
+    paper's pours). The planner plans and simulates with it; the gateway's calibration replays pool pours with it."""
+
+    angular_speed_rad_s: float
+    stop_angle_rad: float
+    hold_s: float
+
+    def __post_init__(self) -> None:
+        if self.angular_speed_rad_s <= 0 or self.stop_angle_rad <= 0 or self.hold_s < 0:
+            raise ValueError("angular speed and stop angle must be positive, hold non-negative")
+
+    @classmethod
+    def from_degrees(cls, angular_speed_deg_s: float, stop_angle_deg: float, hold_s: float) -> PourProfile:
+        return cls(math.radians(angular_speed_deg_s), math.radians(stop_angle_deg), hold_s)
+
+    @property
+    def ramp_s(self) -> float:
+        return self.stop_angle_rad / self.angular_speed_rad_s
+
+    @property
+    def duration_s(self) -> float:
+        return 2.0 * self.ramp_s + self.hold_s
+
+    def angle(self, t: FloatArray | float) -> FloatArray:
+        """θ(t) (rad); 0 before the start and after the end."""
+        t = np.asarray(t, dtype=np.float64)
+        up = self.angular_speed_rad_s * t
+        down = self.stop_angle_rad - self.angular_speed_rad_s * (t - self.ramp_s - self.hold_s)
+        return np.clip(np.minimum(np.minimum(up, self.stop_angle_rad), down), 0.0, self.stop_angle_rad)
+
+    def angular_velocity(self, t: FloatArray | float) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        w = self.angular_speed_rad_s
+        return np.where(t < 0, 0.0, np.where(t < self.ramp_s, w, np.where(t < self.ramp_s + self.hold_s, 0.0,
+                                                                    np.where(t < self.duration_s, -w, 0.0))))
+
+    def sample_times(self, rate_hz: float = UR_CONTROLLER_RATE_HZ) -> FloatArray:
+        n = int(math.floor(self.duration_s * rate_hz + 1e-9))
+        t = np.arange(n + 1) / rate_hz
+        return t if math.isclose(t[-1], self.duration_s, abs_tol=1e-12) else np.append(t, self.duration_s)
+
+    def waypoint_times(self, max_step_rad: float = math.radians(2.0)) -> FloatArray:
+        """Few times that keep every segment at constant speed: the ramps cut into ≤ max_step_rad pieces."""
+        n = max(1, math.ceil(self.stop_angle_rad / max_step_rad))
+        up = np.linspace(0.0, self.ramp_s, n + 1)
+        down = self.ramp_s + self.hold_s + up
+        return np.concatenate([up, down]) if self.hold_s > 0 else np.concatenate([up, down[1:]])
 
 
 class PourWaypoint(BaseModel):
@@ -28,7 +85,7 @@ class PourTrajectory(BaseModel):
     stop_angle_deg: float
     hold_s: float
     duration_s: float
-    controller_rate_hz: float = 500.0
+    controller_rate_hz: float = UR_CONTROLLER_RATE_HZ
     waypoints: list[PourWaypoint]
 
 
