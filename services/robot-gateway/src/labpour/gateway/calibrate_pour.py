@@ -32,14 +32,10 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from labpour.core.containers import get_container, tilt_rotation
-from labpour.core.containers.pour_scene import receiver_rim_drop_m
+from labpour.core.containers.pour_scene import SIM_CLEARANCE_M, SIM_WALL_FACTOR, receiver_rim_drop_m
 from labpour.core.contracts.planner import PourProfile
 from labpour.gateway.pour import PourModel, PourParameters
 
-# The planner's receiver rule (docs/planner.md "Receiver rule"; PourSpec's defaults): the simulated walls
-# are thickened outwards to 3 particle radii and every part of the pourer stays 4 mm above the rim.
-SIM_WALL_FACTOR = 3.0
-SIM_CLEARANCE_M = 0.004
 REPLAY_DT_S = 0.002  # the twin's controller step
 REPLAY_AFTER_S = 1.0  # simulated time after the rotation back ends (the liquid has receded from the lip)
 HELD_OUT_EVERY = 4  # rows whose key hashes to 0 mod 4 are held out of the fit

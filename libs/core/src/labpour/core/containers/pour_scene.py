@@ -15,6 +15,11 @@ import numpy as np
 from . import Container, tilt_rotation
 from ._geometry import FloatArray, Stations, stack_mesh
 
+# The planner's simulated scenes: walls this many particle radii thick (thinner walls leak), and every part of
+# the pourer at least this far above the receiver's rim. The twin's calibration replays pours in the same scene.
+SIM_WALL_FACTOR = 3.0
+SIM_CLEARANCE_M = 0.004
+
 
 def thickened_outer_stations(container: Container, thickness_m: float, dz_m: float = 0.001) -> Stations:
     """An outer hull at least ``thickness_m`` away from the cavity in every direction: each outer section

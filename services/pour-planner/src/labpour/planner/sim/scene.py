@@ -20,7 +20,12 @@ from numpy.typing import NDArray
 
 from labpour.core.containers import Container, get_container, tilt_rotation
 from labpour.core.containers._geometry import shell_mesh
-from labpour.core.containers.pour_scene import receiver_rim_drop_m, thickened_outer_stations
+from labpour.core.containers.pour_scene import (
+    SIM_CLEARANCE_M,
+    SIM_WALL_FACTOR,
+    receiver_rim_drop_m,
+    thickened_outer_stations,
+)
 
 FloatArray = NDArray[np.float64]
 # SPlisHSPlasH gives each fluid particle the volume (and mass) of (2r)^3 (it reports it); a lattice at spacing 2r sums
@@ -40,7 +45,7 @@ class PourSpec:
     hold_s: float
     particle_radius_m: float = 0.002
     max_angle_deg: float = 90.0  # receiver placement must clear the pourer up to this angle
-    clearance_m: float = 0.004
+    clearance_m: float = SIM_CLEARANCE_M
     # Water's kinematic viscosity with an implicit solver. The explicit "standard" model at 0.01 m²/s (10⁴× water) was
     # unstable at these particle sizes: liquid at rest boiled at up to 3 m/s, shrank the time step tenfold and threw
     # particles over the receiver's rim (pilot pours spilled ~40 %; at rest the implicit model stays below 0.03 m/s).
@@ -51,7 +56,7 @@ class PourSpec:
     threads: int = 1
     map_cell_radii: float = 1.5  # volume-map cell size in particle radii
     landing_offset_m: float | None = None  # receiver opening centre beyond the exit point; None: the rule below
-    wall_factor: float = 3.0  # simulated walls are this many particle radii thick (thinner walls leak)
+    wall_factor: float = SIM_WALL_FACTOR  # simulated walls are this many particle radii thick (thinner leak)
     extra: dict[str, float] = field(default_factory=dict)
 
     def key(self) -> tuple[str, str, float, float, float, float, float]:
