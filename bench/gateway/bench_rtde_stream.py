@@ -14,7 +14,8 @@ import httpx
 import numpy as np
 
 from bench.gateway.common import state_dir
-from labpour.gateway.ur_backend import recv_exact
+from labpour.gateway import rtde
+from labpour.gateway.rtde import RTDEMessage
 
 
 def _free(host: str) -> int:
@@ -42,23 +43,15 @@ def main() -> None:
             except httpx.HTTPError:
                 time.sleep(0.2)
         with socket.create_connection((host, rtde_port)) as s:
-            def request(kind: int, payload: bytes = b"") -> bytes:
-                s.sendall(struct.pack(">HB", len(payload) + 3, kind) + payload)
-                while True:
-                    size, got = struct.unpack(">HB", recv_exact(s, 3))
-                    body = recv_exact(s, size - 3)
-                    if got == kind:
-                        return body
-
-            request(86, struct.pack(">H", 2))
-            request(79, struct.pack(">d", 500.0) + b"timestamp,actual_q,actual_qd,actual_TCP_pose,robot_mode")
-            request(83)
+            rtde.request(s, RTDEMessage.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2))
+            rtde.request(s, RTDEMessage.CONTROL_PACKAGE_SETUP_OUTPUTS, rtde.setup_outputs_payload(
+                500.0, ["timestamp", "actual_q", "actual_qd", "actual_TCP_pose", "robot_mode"]))
+            rtde.request(s, RTDEMessage.CONTROL_PACKAGE_START)
             arrivals, stamps = [], []
             end = time.perf_counter() + 10.0
             while time.perf_counter() < end:
-                size, kind = struct.unpack(">HB", recv_exact(s, 3))
-                body = recv_exact(s, size - 3)
-                if kind == 85:
+                kind, body = rtde.read_package(s)
+                if kind == RTDEMessage.DATA_PACKAGE:
                     arrivals.append(time.perf_counter())
                     stamps.append(struct.unpack_from(">d", body, 1)[0])
         a = np.diff(arrivals) * 1000

@@ -22,7 +22,9 @@ from typing import Any
 import httpx
 import pytest
 
-from labpour.gateway.ur_backend import recv_exact
+from labpour.gateway import rtde
+from labpour.gateway.rtde import RTDEMessage as M
+from labpour.gateway.rtde import recv_exact
 
 dashboard_client = pytest.importorskip("dashboard_client")
 rtde_receive = pytest.importorskip("rtde_receive")
@@ -277,38 +279,36 @@ def test_realtime_interface_streams_fixed_packets(gateway: LiveGateway) -> None:
         assert values[94] == 7  # robot mode RUNNING
 
 
-def _rtde(sock: socket.socket, kind: int, payload: bytes = b"") -> tuple[int, bytes]:
-    sock.sendall(struct.pack(">HB", len(payload) + 3, kind) + payload)
-    while True:
-        size, got = struct.unpack(">HB", recv_exact(sock, 3))
-        body = recv_exact(sock, size - 3)
-        if got == kind:
-            return got, body
-
-
 def test_rtde_protocol_setup_and_not_found(gateway: LiveGateway) -> None:
+    # The package types are the RTDE guide's character codes: 'V', 'v', 'O', 'I', 'S', 'U', 'P'.
+    assert [int(m) for m in (M.REQUEST_PROTOCOL_VERSION, M.GET_URCONTROL_VERSION, M.CONTROL_PACKAGE_SETUP_OUTPUTS,
+                             M.CONTROL_PACKAGE_SETUP_INPUTS, M.CONTROL_PACKAGE_START, M.DATA_PACKAGE,
+                             M.CONTROL_PACKAGE_PAUSE)] == [ord(c) for c in "VvOISUP"]
     with socket.create_connection((gateway.ur_host, 30004), timeout=5) as s:
-        assert _rtde(s, 86, struct.pack(">H", 2))[1] == b"\x01"
-        major, minor, _, _ = struct.unpack(">IIII", _rtde(s, 118)[1])
+        assert rtde.request(s, M.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2)) == b"\x01"
+        major, minor, _, _ = struct.unpack(">IIII", rtde.request(s, M.GET_URCONTROL_VERSION))
         assert major >= 5
-        _, reply = _rtde(s, 79, struct.pack(">d", 125.0) + b"actual_q,no_such_variable")
+        reply = rtde.request(s, M.CONTROL_PACKAGE_SETUP_OUTPUTS,
+                             rtde.setup_outputs_payload(125.0, ["actual_q", "no_such_variable"]))
         assert reply[0] == 0 and reply[1:].decode() == "VECTOR6D,NOT_FOUND"
-        _, reply = _rtde(s, 79, struct.pack(">d", 125.0) + b"timestamp,actual_q,output_int_register_12")
+        reply = rtde.request(s, M.CONTROL_PACKAGE_SETUP_OUTPUTS,
+                             rtde.setup_outputs_payload(125.0, ["timestamp", "actual_q", "output_int_register_12"]))
         assert reply[1:].decode() == "DOUBLE,VECTOR6D,INT32"
-        _, reply = _rtde(s, 73, b"input_int_register_30,standard_digital_output_mask,standard_digital_output")
+        reply = rtde.request(s, M.CONTROL_PACKAGE_SETUP_INPUTS,
+                             b"input_int_register_30,standard_digital_output_mask,standard_digital_output")
         assert reply[0] >= 1 and reply[1:].decode() == "INT32,UINT8,UINT8"
         with socket.create_connection((gateway.ur_host, 30004), timeout=5) as other:
-            assert _rtde(other, 86, struct.pack(">H", 2))[1] == b"\x01"
-            taken = _rtde(other, 73, b"input_int_register_30")[1]
+            assert rtde.request(other, M.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2)) == b"\x01"
+            taken = rtde.request(other, M.CONTROL_PACKAGE_SETUP_INPUTS, b"input_int_register_30")
             assert taken[0] == 0 and taken[1:].decode() == "IN_USE"
-        assert _rtde(s, 83)[1] == b"\x01"
+        assert rtde.request(s, M.CONTROL_PACKAGE_START) == b"\x01"
+        # An input data package written out byte by byte: size 10, 'U', recipe, int32 register, mask, outputs.
         s.sendall(struct.pack(">HBBiBB", 3 + 1 + 4 + 1 + 1, 85, reply[0], 7, 0b100, 0b100))
-        size, kind = struct.unpack(">HB", recv_exact(s, 3))
-        body = recv_exact(s, size - 3)
-        assert kind == 85 and len(body) == 1 + 8 + 48 + 4
+        kind, body = rtde.read_package(s)
+        assert kind == M.DATA_PACKAGE and len(body) == 1 + 8 + 48 + 4
         time.sleep(0.2)
         assert gateway.state()["robot"]["digital_out"][2] is True
-        assert _rtde(s, 80)[1] == b"\x01"
+        assert rtde.request(s, M.CONTROL_PACKAGE_PAUSE) == b"\x01"
 
 
 @pytest.mark.parametrize("port_name", ["dashboard", "primary", "secondary", "realtime", "rtde"])

@@ -19,8 +19,10 @@ from typing import Any
 import numpy as np
 
 from labpour.core.contracts.gateway import DeviceJob, EmptyJob, PickPlaceJob, PourJob, ScriptJob
+from labpour.gateway import rtde
 from labpour.gateway.cell import CellError
 from labpour.gateway.motion import TwinError
+from labpour.gateway.rtde import RTDEMessage
 from labpour.gateway.twin import Twin
 from labpour.gateway.urscript import compile_script
 
@@ -38,17 +40,6 @@ class URError(TwinError):
     pass
 
 
-def recv_exact(sock: socket.socket, n: int) -> bytes:
-    """Exactly ``n`` bytes from a stream socket (UR's interfaces frame every message by a length prefix)."""
-    data = b""
-    while len(data) < n:
-        chunk = sock.recv(n - len(data))
-        if not chunk:
-            raise ConnectionError("connection closed by the controller")
-        data += chunk
-    return data
-
-
 class RTDEReader:
     """A minimal RTDE protocol-2 client: subscribes to the state the gateway reports, at 125 Hz."""
 
@@ -58,35 +49,27 @@ class RTDEReader:
         self.latest: dict[str, Any] | None = None
         self.updated = threading.Event()
         self._closed = False
-        if self._request(86, struct.pack(">H", 2))[0] != 1:
+        if rtde.request(self.sock, RTDEMessage.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2))[0] != 1:
             raise URError("controller refused RTDE protocol 2")
-        reply = self._request(79, struct.pack(">d", 125.0) + ",".join(RTDE_OUTPUTS).encode())
+        reply = rtde.request(self.sock, RTDEMessage.CONTROL_PACKAGE_SETUP_OUTPUTS,
+                             rtde.setup_outputs_payload(125.0, RTDE_OUTPUTS))
         if b"NOT_FOUND" in reply:
             raise URError(f"controller lacks RTDE outputs: {reply[1:].decode()}")
-        if self._request(83)[0] != 1:
+        if rtde.request(self.sock, RTDEMessage.CONTROL_PACKAGE_START)[0] != 1:
             raise URError("controller refused RTDE start")
         self.thread = threading.Thread(target=self._loop, daemon=True, name="ur-rtde-reader")
         self.thread.start()
         if not self.updated.wait(5):
             raise URError("no RTDE data from the controller")
 
-    def _request(self, kind: int, payload: bytes = b"") -> bytes:
-        self.sock.sendall(struct.pack(">HB", len(payload) + 3, kind) + payload)
-        while True:
-            size, got = struct.unpack(">HB", recv_exact(self.sock, 3))
-            body = recv_exact(self.sock, size - 3)
-            if got == kind:
-                return body
-
     def _loop(self) -> None:
         self.sock.settimeout(2.0)
         while not self._closed:
             try:
-                size, kind = struct.unpack(">HB", recv_exact(self.sock, 3))
-                body = recv_exact(self.sock, size - 3)
+                kind, body = rtde.read_package(self.sock)
             except (OSError, ConnectionError, struct.error):
                 return
-            if kind != 85:
+            if kind != RTDEMessage.DATA_PACKAGE:
                 continue
             v = RTDE_FORMAT.unpack(body)
             state = {"timestamp": v[1], "q": list(v[2:8]), "qd": list(v[8:14]), "tcp_pose": list(v[14:20]),

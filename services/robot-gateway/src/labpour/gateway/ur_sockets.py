@@ -19,8 +19,10 @@ from typing import Any
 
 import numpy as np
 
+from labpour.gateway import rtde
 from labpour.gateway.controller import ProgramRunner
 from labpour.gateway.robot import ROBOT_MODES, SAFETY_MODES, Robot
+from labpour.gateway.rtde import RTDEMessage
 from labpour.gateway.urscript import ScriptError
 
 log = logging.getLogger("labpour.gateway.sockets")
@@ -378,15 +380,6 @@ class RealtimeHandler(ScriptStateHandler):
 
 # ---- RTDE 30004 ------------------------------------------------------------------------------------
 
-RTDE_REQUEST_PROTOCOL_VERSION = 86
-RTDE_GET_URCONTROL_VERSION = 118
-RTDE_TEXT_MESSAGE = 77
-RTDE_DATA_PACKAGE = 85
-RTDE_CONTROL_PACKAGE_SETUP_OUTPUTS = 79
-RTDE_CONTROL_PACKAGE_SETUP_INPUTS = 73
-RTDE_CONTROL_PACKAGE_START = 83
-RTDE_CONTROL_PACKAGE_PAUSE = 80
-
 RTDE_FORMATS = {"DOUBLE": "d", "UINT64": "Q", "UINT32": "I", "INT32": "i", "UINT8": "B", "BOOL": "?",
                 "VECTOR3D": "3d", "VECTOR6D": "6d", "VECTOR6INT32": "6i", "VECTOR6UINT32": "6I"}
 
@@ -511,10 +504,6 @@ class RTDEProtocolError(Exception):
     pass
 
 
-def rtde_pack(kind: int, payload: bytes = b"") -> bytes:
-    return struct.pack(">HB", len(payload) + 3, kind) + payload
-
-
 class RTDEHandler(socketserver.BaseRequestHandler):
     server: _Server
 
@@ -544,12 +533,12 @@ class RTDEHandler(socketserver.BaseRequestHandler):
                     return
                 buffer += chunk
                 while len(buffer) >= 3:
-                    size, kind = struct.unpack_from(">HB", buffer)
-                    if size < 3:
+                    size, kind = rtde.HEADER.unpack_from(buffer)
+                    if size < rtde.HEADER.size:
                         raise RTDEProtocolError("bad package size")
                     if len(buffer) < size:
                         break
-                    payload, buffer = buffer[3:size], buffer[size:]
+                    payload, buffer = buffer[rtde.HEADER.size:size], buffer[size:]
                     self.dispatch(kind, payload)
         except (RTDEProtocolError, struct.error, UnicodeDecodeError, ValueError) as exc:
             log.info("RTDE connection closed: %s", exc)
@@ -567,15 +556,15 @@ class RTDEHandler(socketserver.BaseRequestHandler):
 
     def dispatch(self, kind: int, payload: bytes) -> None:
         ctx = self.server.twin
-        if kind == RTDE_REQUEST_PROTOCOL_VERSION:
+        if kind == RTDEMessage.REQUEST_PROTOCOL_VERSION:
             (version,) = struct.unpack(">H", payload)
             accepted = version in (1, 2)
             if accepted:
                 self.protocol = version
-            self.send(rtde_pack(kind, struct.pack(">B", 1 if accepted else 0)))
-        elif kind == RTDE_GET_URCONTROL_VERSION:
-            self.send(rtde_pack(kind, struct.pack(">IIII", *CONTROLLER_VERSION)))
-        elif kind == RTDE_CONTROL_PACKAGE_SETUP_OUTPUTS:
+            self.send(rtde.pack(kind, struct.pack(">B", 1 if accepted else 0)))
+        elif kind == RTDEMessage.GET_URCONTROL_VERSION:
+            self.send(rtde.pack(kind, struct.pack(">IIII", *CONTROLLER_VERSION)))
+        elif kind == RTDEMessage.CONTROL_PACKAGE_SETUP_OUTPUTS:
             if self.protocol >= 2:
                 (frequency,) = struct.unpack_from(">d", payload)
                 names_raw = payload[8:]
@@ -588,8 +577,8 @@ class RTDEHandler(socketserver.BaseRequestHandler):
             if ok:
                 fmt = struct.Struct(">B" + "".join(RTDE_FORMATS[t] for t in types))
                 self.output_recipes[recipe_id] = (frequency, names, fmt)
-            self.send(rtde_pack(kind, struct.pack(">B", recipe_id) + ",".join(types).encode()))
-        elif kind == RTDE_CONTROL_PACKAGE_SETUP_INPUTS:
+            self.send(rtde.pack(kind, struct.pack(">B", recipe_id) + ",".join(types).encode()))
+        elif kind == RTDEMessage.CONTROL_PACKAGE_SETUP_INPUTS:
             names = [n.strip() for n in payload.decode("utf-8").split(",") if n.strip()]
             types = []
             with ctx.rtde_lock:
@@ -607,22 +596,22 @@ class RTDEHandler(socketserver.BaseRequestHandler):
             recipe_id = len(self.input_recipes) + 1 if ok else 0
             if ok:
                 self.input_recipes[recipe_id] = (names, struct.Struct(">" + "".join(RTDE_FORMATS[t] for t in types)))
-            self.send(rtde_pack(kind, struct.pack(">B", recipe_id) + ",".join(types).encode()))
-        elif kind == RTDE_CONTROL_PACKAGE_START:
+            self.send(rtde.pack(kind, struct.pack(">B", recipe_id) + ",".join(types).encode()))
+        elif kind == RTDEMessage.CONTROL_PACKAGE_START:
             accepted = bool(self.output_recipes) or bool(self.input_recipes)
             if accepted:
                 self.sending.set()
-            self.send(rtde_pack(kind, struct.pack(">B", 1 if accepted else 0)))
-        elif kind == RTDE_CONTROL_PACKAGE_PAUSE:
+            self.send(rtde.pack(kind, struct.pack(">B", 1 if accepted else 0)))
+        elif kind == RTDEMessage.CONTROL_PACKAGE_PAUSE:
             self.sending.clear()
-            self.send(rtde_pack(kind, struct.pack(">B", 1)))
-        elif kind == RTDE_DATA_PACKAGE:
+            self.send(rtde.pack(kind, struct.pack(">B", 1)))
+        elif kind == RTDEMessage.DATA_PACKAGE:
             (recipe_id,) = struct.unpack_from(">B", payload)
             if recipe_id not in self.input_recipes:
                 raise RTDEProtocolError(f"data package for unknown input recipe {recipe_id}")
             names, fmt = self.input_recipes[recipe_id]
             self.apply_inputs(names, fmt.unpack(payload[1:]))
-        elif kind == RTDE_TEXT_MESSAGE:
+        elif kind == RTDEMessage.TEXT_MESSAGE:
             pass  # client log lines are accepted and dropped
         else:
             raise RTDEProtocolError(f"unknown package type {kind}")
@@ -669,7 +658,7 @@ class RTDEHandler(socketserver.BaseRequestHandler):
                     else:
                         values.append(v)
                 body = fmt.pack(recipe_id, *values) if self.protocol >= 2 else fmt.pack(0, *values)[1:]
-                self.send(rtde_pack(RTDE_DATA_PACKAGE, body))
+                self.send(rtde.pack(RTDEMessage.DATA_PACKAGE, body))
             due += 1.0 / frequency
             delay = due - time.perf_counter()
             if delay > 0:
