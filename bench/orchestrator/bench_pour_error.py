@@ -81,8 +81,8 @@ class Cell:
         images: list[str] = []
         intrinsics = None
         estimate = None
-        for _ in range(2):
-            view = self.gateway.send(gw.camera_view(BOTTLE))
+        for number in (1, 2):
+            view = self.gateway.send(gw.camera_view(BOTTLE, view=number))
             images.append(vision_api.encode_image(view.png))
             intrinsics = view.intrinsics or intrinsics
             estimate = self.vision.send(vision_api.estimate_volume(EstimateVolumeRequest(

@@ -313,6 +313,19 @@ def test_camera_renders_the_named_container_with_the_shared_renderer(client: Tes
     assert client.get("/camera", params={"target": "nothing"}).status_code == 422
 
 
+def test_a_second_camera_view_sees_the_container_from_another_side(client: TestClient) -> None:
+    first = client.get("/camera", params={"target": "media_bottle"})
+    again = client.get("/camera", params={"target": "media_bottle", "view": 1})
+    second = client.get("/camera", params={"target": "media_bottle", "view": 2})
+    assert first.status_code == again.status_code == second.status_code == 200
+    assert first.content == again.content  # the same view of the same scene is the same image
+    assert second.content != first.content and second.headers["x-view"] == "2"
+    assert second.headers["x-true-volume-ml"] == first.headers["x-true-volume-ml"]
+    bad = client.get("/camera", params={"view": 0})
+    assert bad.status_code == 422 and bad.headers["content-type"].startswith("application/problem+json")
+    assert "view" in bad.text
+
+
 def test_urscript_language_subset(client: TestClient) -> None:
     script = """def check():
   global total = 0

@@ -322,7 +322,7 @@ class StepHandlers:
         viewed = 0
         for view in (1, 2):
             try:
-                shot = await self.gateway.send(gw.camera_view(name))
+                shot = await self.gateway.send(gw.camera_view(name, view=view))
             except ServiceError as exc:
                 raise _service_error(exc, "gateway /camera") from exc
             pngs.append(shot.png)

@@ -314,7 +314,10 @@ async def devices(request: Request) -> dict[str, Any]:
 
 @router.get("/camera", summary="PNG of a container from the cell camera (shared renderer)",
             responses={200: {"content": {"image/png": {}}}})
-async def camera(request: Request, target: str | None = Query(None), depth: bool = Query(False)) -> Response:
+async def camera(request: Request, target: str | None = Query(None), depth: bool = Query(False),
+                 view: int = Query(1, ge=1, le=8, description="Which view: 1 as mounted; each further view sees the "
+                                                              "container turned another 90° about its axis.")
+                 ) -> Response:
     gw = _gateway(request)
     gw.twin_only("GET /camera")
     twin = gw.twin
@@ -333,11 +336,14 @@ async def camera(request: Request, target: str | None = Query(None), depth: bool
     seed = (gw.settings.seed * 7919 + sum(map(ord, name)) * 131 + int(round(volume * 10))) % (2**31)
     from labpour.render import render_container_view
 
-    cache_key = (container, round(volume, 3), seed, distance)
+    # A second view (the paper averaged two) sees the container from another side, as if the robot had turned it.
+    azimuth = None if view == 1 else (seed % 360) + 90.0 * (view - 1)
+    cache_key = (container, round(volume, 3), seed, distance, view)
     result = gw.camera_cache.get(cache_key)
     if result is None:  # the same scene renders the same image: keep the last few (renders take seconds)
         result = await run_in_threadpool(render_container_view, container, volume, seed=seed, distance_m=distance,
-                                          method=gw.settings.camera_method, spp=gw.settings.camera_spp)
+                                          method=gw.settings.camera_method, spp=gw.settings.camera_spp,
+                                          azimuth_deg=azimuth)
         gw.camera_cache[cache_key] = result
         while len(gw.camera_cache) > 16:
             gw.camera_cache.pop(next(iter(gw.camera_cache)))
@@ -350,7 +356,7 @@ async def camera(request: Request, target: str | None = Query(None), depth: bool
     else:
         Image.fromarray(result.rgb).save(buf, format="PNG")
     intr = result.intrinsics
-    headers = {"X-Target": name, "X-Container": container, "X-Location": location,
+    headers = {"X-Target": name, "X-Container": container, "X-Location": location, "X-View": str(view),
                "X-True-Volume-ml": f"{volume:.3f}", "X-Camera-Distance-m": f"{distance:.3f}",
                "X-Opening-Position": ",".join(f"{v:.4f}" for v in opening),
                "X-Intrinsics": ",".join(f"{getattr(intr, k):.4f}" for k in ("fx", "fy", "cx", "cy"))

@@ -38,10 +38,12 @@ def devices() -> Call[Any]:
     return Call("GET", "/devices", parse_json)
 
 
-def _camera_params(target: str | None, depth: bool) -> dict[str, Any]:
+def _camera_params(target: str | None, depth: bool, view: int = 1) -> dict[str, Any]:
     params: dict[str, Any] = {"depth": str(depth).lower()}
     if target:
         params["target"] = target
+    if view != 1:
+        params["view"] = view
     return params
 
 
@@ -87,9 +89,10 @@ def parse_camera_view(reply: httpx.Response) -> CameraView:
                       distance_m=_number(headers.get("x-camera-distance-m")), headers=headers)
 
 
-def camera_view(target: str | None = None, *, depth: bool = False) -> Call[CameraView]:
-    """``GET /camera`` with the reply's headers read: the image's intrinsics and the twin's annotations."""
-    return Call("GET", "/camera", parse_camera_view, params=_camera_params(target, depth))
+def camera_view(target: str | None = None, *, depth: bool = False, view: int = 1) -> Call[CameraView]:
+    """``GET /camera`` with the reply's headers read: the image's intrinsics and the twin's annotations.
+    ``view`` 2, 3, ... see the container from another side (a second view when the first is not confident)."""
+    return Call("GET", "/camera", parse_camera_view, params=_camera_params(target, depth, view))
 
 
 def protective_stop() -> Call[Any]:
