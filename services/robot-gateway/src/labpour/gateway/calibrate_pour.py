@@ -143,7 +143,7 @@ def scene_of(pool: Pool, pour: PoolPour) -> tuple[float, float]:
     if "landing_offset_m" in design and abs(float(design["landing_offset_m"]) - offset) > 1e-9:
         raise ValueError(f"{pour.container}: the pool was simulated with landing offset "
                          f"{design['landing_offset_m']} m, the catalogue says {offset} m")
-    max_angle = float(design.get("stop_angle_deg", [0.0, 90.0])[1])
+    max_angle = float(design.get("scene_max_angle_deg", design.get("stop_angle_deg", [0.0, 90.0])[1]))
     return simulated_rim_drop_m(pour.container, pour.receiver, pour.particle_radius_m, max_angle, offset), offset
 
 

@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,22 @@ class Range:
         return round((self.low + u * (self.high - self.low)) / step) * step
 
 
+@lru_cache(maxsize=8)
+def _retained_table(container: str) -> tuple[np.ndarray, np.ndarray]:
+    """Retained volume (mL) over pour angles 0-90° past the start tilt, 0.25° apart (non-increasing)."""
+    c = get_container(container)
+    angles = np.arange(0.0, 90.0 + 1e-9, 0.25)
+    retained = np.array([c.retained_volume_ml(c.pour_start_tilt_rad + math.radians(a)) for a in angles])
+    return angles, np.minimum.accumulate(retained)
+
+
+def flow_onset_deg(container: str, start_volume_ml: float) -> float:
+    """Pour angle past the catalogue start tilt at which ``start_volume_ml`` reaches the exit lip (quasi-static,
+    from the catalogue geometry; interpolated on a 0.25° table so a design of hundreds of pours is quick)."""
+    angles, retained = _retained_table(container)
+    return float(np.interp(start_volume_ml, retained[::-1], angles[::-1]))
+
+
 @dataclass(frozen=True)
 class ContainerDesign:
     """Ranges swept for one pouring container (the paper's grids give the ranges)."""
@@ -60,6 +77,24 @@ class ContainerDesign:
     angular_speed_deg_s: float
     particle_radius_m: float
     landing_offset_m: float | None  # None: the geometric rule in labpour.planner.sim.scene
+    seed_offset: int = 0  # this design's Sobol sequence is seeded with the sweep seed + this (stable per design)
+    # True: ``stop_angle_deg`` is measured from the start volume's flow onset (the catalogue tilt at which that
+    # volume reaches the lip), so every pour explores the few degrees past the onset where small volumes pour.
+    onset_relative: bool = False
+    scene_max_angle_deg: float | None = None  # receiver placement clears the pourer up to this (default: range top)
+    min_stop_angle_deg: float = 0.5
+
+    @property
+    def placement_max_angle_deg(self) -> float:
+        return self.scene_max_angle_deg if self.scene_max_angle_deg is not None else self.stop_angle_deg.high
+
+    def stop_angle_at(self, start_volume_ml: float, u: float) -> float:
+        """The stop angle (deg, 0.5° steps) of design coordinate ``u`` for this start volume."""
+        if not self.onset_relative:
+            return self.stop_angle_deg.at(u, 0.5)
+        onset = flow_onset_deg(self.container, start_volume_ml)
+        angle = round((onset + self.stop_angle_deg.low + u * (self.stop_angle_deg.high - self.stop_angle_deg.low)) / 0.5)
+        return max(self.min_stop_angle_deg, angle * 0.5)
 
     def spec(self, receiver: str, start_volume_ml: float, angular_speed_deg_s: float, stop_angle_deg: float,
              hold_s: float, particle_radius_m: float | None = None, map_cell_radii: float | None = None) -> PourSpec:
@@ -67,7 +102,7 @@ class ContainerDesign:
         return PourSpec(container=self.container, receiver=receiver, start_volume_ml=start_volume_ml,
                         angular_speed_deg_s=angular_speed_deg_s, stop_angle_deg=stop_angle_deg, hold_s=hold_s,
                         particle_radius_m=particle_radius_m or self.particle_radius_m,
-                        max_angle_deg=self.stop_angle_deg.high, landing_offset_m=self.landing_offset_m,
+                        max_angle_deg=self.placement_max_angle_deg, landing_offset_m=self.landing_offset_m,
                         **({"map_cell_radii": map_cell_radii} if map_cell_radii else {}))
 
 
@@ -84,17 +119,25 @@ class ContainerDesign:
 # delivered at most 28 mL without a gush (spill 1-3 mL), all others spilled 20-380 mL; the longer holds let the
 # planner deliver 30-60 mL by holding just past the angle where the flow starts rather than by tipping further.
 # The offsets live in the catalogue (``pour_landing_offset_m``), where the twin reads them too.
+# The bottle's 20-90 deg (the paper's range, in its own angle convention) starts past the flow onset of every start
+# volume above ~100 mL in ours (onset from the catalogue geometry: 500 mL 0.7 deg, 400 mL 5.2, 300 mL 9.8,
+# 200 mL 14.6, 100 mL 19.3), so most of those pours gush. "Gibco_500mL@onset" sweeps the stop angle from 1 deg before
+# to 16 deg past each start volume's onset instead, in the same scene (receiver placed for up to 90 deg), where the
+# 5-100 mL a media change asks for are poured; the pool's bottle pours after the first 190 come from it.
 DESIGNS = {
     "Cell_Flask_160mL": ContainerDesign("Cell_Flask_160mL", Range(15, 145), Range(2, 50), Range(0.2, 1.8),
                                         10.0, 0.0025, get_container("Cell_Flask_160mL").pour_landing_offset_m),
     "Gibco_500mL": ContainerDesign("Gibco_500mL", Range(50, 500), Range(20, 90), Range(0.2, 4.0),
-                                   15.0, 0.003, get_container("Gibco_500mL").pour_landing_offset_m),
+                                   15.0, 0.003, get_container("Gibco_500mL").pour_landing_offset_m, seed_offset=1),
+    "Gibco_500mL@onset": ContainerDesign("Gibco_500mL", Range(50, 500), Range(-1, 16), Range(0.2, 4.0),
+                                         15.0, 0.003, get_container("Gibco_500mL").pour_landing_offset_m,
+                                         seed_offset=2, onset_relative=True, scene_max_angle_deg=90.0),
 }
 
 
 @dataclass(frozen=True)
 class SweepConfig:
-    containers: tuple[str, ...] = ("Cell_Flask_160mL", "Gibco_500mL")
+    containers: tuple[str, ...] = ("Cell_Flask_160mL", "Gibco_500mL@onset")  # names of DESIGNS
     receiver: str = DEFAULT_RECEIVER
     per_container: int = 512
     seed: int = 7
@@ -108,38 +151,53 @@ class SweepConfig:
                 "seed": self.seed, "overrides": {"particle_radius_m": self.particle_radius_m,
                                                  "angular_speed_deg_s": self.angular_speed_deg_s,
                                                  "map_cell_radii": self.map_cell_radii},
-                "design": "scrambled Sobol over (start volume, stop angle, hold), interleaved",
-                "ranges": {c: {"start_volume_ml": [DESIGNS[c].start_volume_ml.low, DESIGNS[c].start_volume_ml.high],
-                               "stop_angle_deg": [DESIGNS[c].stop_angle_deg.low, DESIGNS[c].stop_angle_deg.high],
-                               "hold_s": [DESIGNS[c].hold_s.low, DESIGNS[c].hold_s.high],
-                               "angular_speed_deg_s": DESIGNS[c].angular_speed_deg_s,
-                               "particle_radius_m": DESIGNS[c].particle_radius_m,
-                               "landing_offset_m": DESIGNS[c].landing_offset_m}
-                           for c in self.containers}}
+                "design": "scrambled Sobol over (start volume, stop angle, hold) per design, interleaved",
+                # Every design, not only this run's: a pool holds the pours of earlier runs' designs too.
+                "ranges": {name: {"container": d.container,
+                                  "start_volume_ml": [d.start_volume_ml.low, d.start_volume_ml.high],
+                                  "stop_angle_deg": [d.stop_angle_deg.low, d.stop_angle_deg.high],
+                                  "stop_angle_from": "flow onset" if d.onset_relative else "start tilt",
+                                  "scene_max_angle_deg": d.placement_max_angle_deg,
+                                  "hold_s": [d.hold_s.low, d.hold_s.high],
+                                  "angular_speed_deg_s": d.angular_speed_deg_s,
+                                  "particle_radius_m": d.particle_radius_m,
+                                  "landing_offset_m": d.landing_offset_m}
+                           for name, d in DESIGNS.items()}}
 
 
-def design(config: SweepConfig) -> list[PourSpec]:
-    """Every pour of the sweep, in the order they run."""
+def design_lists(config: SweepConfig) -> list[list[PourSpec]]:
+    """Each design's pours in its Sobol order."""
     per: list[list[PourSpec]] = []
-    for k, name in enumerate(config.containers):
+    for name in config.containers:
         d = DESIGNS[name]
-        sobol = qmc.Sobol(d=3, scramble=True, seed=config.seed + k)
+        sobol = qmc.Sobol(d=3, scramble=True, seed=config.seed + d.seed_offset)
         m = max(1, math.ceil(math.log2(config.per_container)))
         u = sobol.random_base2(m)[: config.per_container]
         specs = []
         for row in u:
-            specs.append(d.spec(config.receiver, d.start_volume_ml.at(row[0], 1.0),
-                                config.angular_speed_deg_s or d.angular_speed_deg_s, d.stop_angle_deg.at(row[1], 0.5),
-                                d.hold_s.at(row[2], 0.1), config.particle_radius_m, config.map_cell_radii))
+            start = d.start_volume_ml.at(row[0], 1.0)
+            specs.append(d.spec(config.receiver, start, config.angular_speed_deg_s or d.angular_speed_deg_s,
+                                d.stop_angle_at(start, row[1]), d.hold_s.at(row[2], 0.1), config.particle_radius_m,
+                                config.map_cell_radii))
         per.append(specs)
+    return per
+
+
+def interleave(per: list[list[PourSpec]]) -> list[PourSpec]:
+    """One pour of each list in turn, each point once (rounding can repeat a point)."""
     out: list[PourSpec] = []
     seen: set[tuple[Any, ...]] = set()
-    for i in range(max(len(p) for p in per)):
+    for i in range(max((len(p) for p in per), default=0)):
         for p in per:
-            if i < len(p) and p[i].key() not in seen:  # rounding can repeat a point; run it once
+            if i < len(p) and p[i].key() not in seen:
                 seen.add(p[i].key())
                 out.append(p[i])
     return out
+
+
+def design(config: SweepConfig) -> list[PourSpec]:
+    """Every pour of the sweep, in the order a fresh sweep runs them."""
+    return interleave(design_lists(config))
 
 
 def record_key(rec: dict[str, Any]) -> tuple[Any, ...]:
@@ -227,7 +285,8 @@ class Sweep:
 
     def pending(self, limit: int | None = None) -> tuple[list[PourSpec], int]:
         done = {record_key(r) for r in read_records(self.results)}
-        todo = [s for s in design(self.config) if s.key() not in done]
+        # Each design's own remaining pours, interleaved: a design that is further along does not wait for the others.
+        todo = interleave([[s for s in specs if s.key() not in done] for specs in design_lists(self.config)])
         return (todo if limit is None else todo[:limit]), len(done)
 
     def _store(self, rec: dict[str, Any]) -> None:
@@ -240,7 +299,7 @@ class Sweep:
 
     def write_manifest(self) -> dict[str, Any]:
         recs = read_records(self.results)
-        per = {c: sum(1 for r in recs if r["container"] == c) for c in self.config.containers}
+        per = {c: sum(1 for r in recs if r["container"] == c) for c in sorted({r["container"] for r in recs})}
         wall = sum(r["wall_s"] for r in recs)
         manifest = {
             "engine": engine_version(),
