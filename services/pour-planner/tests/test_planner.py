@@ -103,3 +103,23 @@ def test_plan_near_the_edge_says_so():
     m = PairModel(make_slice())
     plan = m.plan_surface(float(m.box.low[0]) + 1.0, 10.0, None)
     assert plan.near_edge and any("edge" in w for w in plan.warnings)
+
+
+def test_angle_edge_is_judged_against_the_angles_simulated_from_that_start_volume():
+    # An onset-relative design: large start volumes were only simulated at small angles, small ones at large.
+    rng = np.random.default_rng(5)
+    n = 240
+    v = rng.uniform(50, 500, n)
+    onset = 22.0 * (1 - v / 520)
+    a = np.clip(onset + rng.uniform(-1, 16, n), 0.5, None)
+    h = rng.uniform(0.2, 4.0, n)
+    poured = np.clip(v * 0.02 * (a - onset) * h, 0, None)
+    sl = PoolSlice("Gibco_500mL", "Cell_Flask_160mL", v, a, h, np.full(n, 15.0), 0.95 * poured, 0.05 * poured,
+                   v - poured, 0.2, list(range(n)))
+    m = PairModel(sl)
+    lo, hi = m.local_angle_range(480.0)
+    assert lo < 3.0 and hi < 22.0 < float(m.box.high[1])  # far below the pool's largest angle
+    inside = m._finish("surface", 480.0, 20.0, 0.5 * (lo + hi), 2.0, 20.0, 1.0, 0.3, 480.0, None)
+    assert not any("stop angle" in w for w in inside.warnings)
+    beyond = m._finish("surface", 480.0, 20.0, hi + 5.0, 2.0, 20.0, 1.0, 0.3, 480.0, None)
+    assert beyond.near_edge and any("stop angle" in w for w in beyond.warnings)

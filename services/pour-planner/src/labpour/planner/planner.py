@@ -110,6 +110,14 @@ class PairModel:
         std = float(np.sqrt(np.mean(self.residual[idx] ** 2)))
         return k, max(std, self.sl.particle_volume_ml), float(d[idx[0]]), self.sl.rows[int(idx[0])]
 
+    def local_angle_range(self, start: float) -> tuple[float, float]:
+        """Stop angles the pool simulated from start volumes within a tenth of the start range of ``start``
+        (a design relative to the flow onset covers different angles at different volumes)."""
+        width = 0.1 * float(self.box.high[0] - self.box.low[0])
+        near = np.abs(self.sl.start_ml - start) <= width
+        angles = self.sl.angle_deg[near] if near.sum() >= 2 else self.sl.angle_deg
+        return float(angles.min()), float(angles.max())
+
     def check_start(self, start: float) -> None:
         lo, hi = float(self.box.low[0]), float(self.box.high[0])
         if not lo <= start <= hi:
@@ -125,10 +133,18 @@ class PairModel:
         near = False
         names = ("start volume", "stop angle", "hold time")
         for i, name in enumerate(names):
+            if i == 1:
+                continue  # the angles simulated depend on the start volume: checked locally below
             if span[i] > 0 and (u[i] < EDGE_FRACTION or u[i] > 1 - EDGE_FRACTION):
                 near = True
                 warnings.append(f"{name} is at the edge of the simulated range "
                                 f"({self.box.low[i]:g}–{self.box.high[i]:g})")
+        a_lo, a_hi = self.local_angle_range(start)
+        margin = EDGE_FRACTION * (a_hi - a_lo)
+        if a_hi > a_lo and not a_lo + margin <= angle <= a_hi - margin:
+            near = True
+            warnings.append(f"stop angle is at the edge of the angles simulated from about this start volume "
+                            f"({a_lo:g}–{a_hi:g}°)")
         if nearest > SPARSE_DISTANCE:
             near = True
             warnings.append(f"few simulations near this plan (nearest at {nearest:.2f} of the range); "
