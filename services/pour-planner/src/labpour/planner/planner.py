@@ -167,7 +167,13 @@ class PairModel:
             raise PlanningError("body.max_spill_ml", f"every plan is predicted to spill more than {max_spill:g} mL; "
                                 f"the least is {spill.min():.2f} mL", [float(spill.min()), float(start)])
         reach_hi = float(recv[feasible].max())
-        if target > reach_hi + max(2.0, self.sl.particle_volume_ml):
+        slack = max(2.0, self.sl.particle_volume_ml)
+        if target > reach_hi + slack and max_spill is not None and target <= float(recv.max()) + slack:
+            # reachable, but not within the spill limit: the limit is what the caller has to change
+            raise PlanningError("body.max_spill_ml", f"with at most {max_spill:g} mL spill the simulations deliver at "
+                                f"most {reach_hi:.1f} mL from {start:g} mL, not {target:g} mL (up to "
+                                f"{float(recv.max()):.1f} mL without the limit)", [float(spill.min()), float(start)])
+        if target > reach_hi + slack:
             raise PlanningError("body.target_volume_ml", f"target {target:g} mL is more than the simulations deliver "
                                 f"from {start:g} mL (at most {reach_hi:.1f} mL)", [0.0, round(reach_hi, 2)])
         best = int(np.argmin(np.where(feasible, cost, np.inf)))

@@ -21,6 +21,7 @@ from labpour.core.containers import get_container
 FloatArray = NDArray[np.float64]
 KNOTS = 3
 RIDGE = 1e-3
+EXCESS_QUANTILES = (0.2, 0.4, 0.6, 0.8)  # of the pool's volumes above the lip, where flow is
 
 
 def _ramps(u: FloatArray, k: int = KNOTS) -> FloatArray:
@@ -55,26 +56,60 @@ class MonotoneSurface:
         self.static = static
         self.scale = scale_ml
         self.coef: FloatArray | None = None
+        self.excess_knots: FloatArray = np.zeros(0)
 
     def features(self, x: FloatArray) -> FloatArray:
         x = np.atleast_2d(np.asarray(x, dtype=np.float64))
         u = np.clip(self.box.unit(x), 0.0, 1.0)
         rv, ra, rh = _ramps(u[:, 0]), _ramps(u[:, 1]), _ramps(u[:, 2])
         s = (self.static(x[:, 0], x[:, 1]) / self.scale)[:, None]
+        # Hinges in the volume above the lip: the flow (and a gush's spill) sets in past a head, not in proportion
+        # to the angle; each is non-decreasing in start volume and angle, as the excess is.
         cols = [np.ones((len(x), 1)), -np.ones((len(x), 1)), s, s * rh, s * ra, s * rv, rv, ra, rh]
+        if self.excess_knots.size:
+            hinges = np.maximum(0.0, s - self.excess_knots[None, :])
+            cols += [hinges, *(hinges * rh[:, [j]] for j in range(KNOTS))]
         cols += [rv[:, [i]] * ra[:, [j]] for i in range(KNOTS) for j in range(KNOTS)]
         cols += [ra[:, [i]] * rh[:, [j]] for i in range(KNOTS) for j in range(KNOTS)]
         cols += [rv[:, [i]] * rh[:, [j]] for i in range(KNOTS) for j in range(KNOTS)]
         return np.hstack(cols)
 
     def fit(self, x: FloatArray, y: FloatArray) -> MonotoneSurface:
+        """Fit with and without the excess hinges and keep the variant that predicts held-out rows better
+        (5-fold cross-validation): the hinges help where the pool resolves the flow onset, and only overfit
+        where it does not."""
+        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        y = np.asarray(y, dtype=np.float64)
+        excess = self.static(x[:, 0], x[:, 1]) / self.scale
+        flowing = excess[excess > 0]
+        knots = np.quantile(flowing, EXCESS_QUANTILES) if len(flowing) >= 10 else np.zeros(0)
+        best: tuple[float, FloatArray] | None = None
+        for candidate in ([np.zeros(0), knots] if knots.size and len(x) >= 50 else [knots]):
+            self.excess_knots = candidate
+            error = self._cv_rmse(x, y) if knots.size and len(x) >= 50 else 0.0
+            if best is None or error < best[0]:
+                best = (error, candidate)
+        assert best is not None
+        self.excess_knots = best[1]
+        self.coef = self._solve(x, y)
+        return self
+
+    def _cv_rmse(self, x: FloatArray, y: FloatArray, folds: int = 5) -> float:
+        fold = np.arange(len(x)) % folds
+        sq = 0.0
+        for k in range(folds):
+            train = fold != k
+            coef = self._solve(x[train], y[train])
+            sq += float(np.sum((self.features(x[~train]) @ coef * self.scale - y[~train]) ** 2))
+        return math.sqrt(sq / len(x))
+
+    def _solve(self, x: FloatArray, y: FloatArray) -> FloatArray:
         a = self.features(x)
         n_cols = a.shape[1]
         reg = math.sqrt(RIDGE * len(x)) * np.eye(n_cols)
         reg[:2] = 0.0  # the constant is not shrunk
         coef, _ = nnls(np.vstack([a, reg]), np.concatenate([y / self.scale, np.zeros(n_cols)]), maxiter=50 * n_cols)
-        self.coef = coef
-        return self
+        return coef
 
     def __call__(self, x: FloatArray) -> FloatArray:
         if self.coef is None:
