@@ -19,9 +19,9 @@ from .test_http_api import _prepare_pour
 POOL = Path(__file__).resolve().parents[2] / "services/pour-planner/src/labpour/planner/data/pool"
 POURERS = ("Cell_Flask_160mL", "Gibco_500mL")
 # Upper bounds on the RMSE (mL) of the calibrated model over all shipped pool rows, poured / received.
-# Measured with `python -m labpour.gateway.calibrate_pour` on the 103-row pool (sha256/16 dad642cc708f15ce), all
-# rows: flask 1.42 / 2.14 mL, bottle 5.89 / 8.09 mL (docs/gateway.md "Pour model"); the bounds are those plus
-# 50 % for the rows the pool is still gaining.
+# Measured with `python -m labpour.gateway.calibrate_pour` on the 802-row pool (sha256/16 d46802b2d2b3ddd9), fitted /
+# held-out rows: flask 1.37 / 1.50 and 1.98 / 2.40 mL, bottle 8.28 / 8.20 and 9.69 / 9.19 mL (docs/gateway.md
+# "Pour model"); the bounds leave room for the rows a growing pool adds.
 RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (2.2, 3.3), "Gibco_500mL": (9.0, 12.2)}
 
 
