@@ -64,9 +64,10 @@ class Cell:
     def device(self, device: str, operation: str) -> None:
         self.job({"kind": "device", "device": device, "operation": operation, "args": {}})
 
-    def prepare(self) -> None:
-        """Reset; the flask open and empty in the holder, the media bottle open at the decapper."""
-        self.gateway.send(gw.reset())
+    def prepare(self, seed: int) -> None:
+        """Reset with a new seed of the twin's per-pour variations (else every cycle from the full bottle would
+        repeat the same pours); the flask open and empty in the holder, the media bottle open at the decapper."""
+        self.gateway.send(gw.reset(seed))
         self.device("incubator", "open_door")
         self.move(FLASK, "incubator_shelf_1", "decapper")
         self.device("incubator", "close_door")
@@ -177,9 +178,11 @@ def main() -> None:
         cell = Cell(stack)
         try:
             prepared_for = None
+            cycles = 0
             for n, (target, i) in enumerate(todo, 1):
                 if prepared_for != target or cell.bottle_ml() < args.min_start + target:
-                    cell.prepare()
+                    cell.prepare(seed=1000 * int(target) + cycles)
+                    cycles += 1
                     prepared_for = target
                 started = time.monotonic()
                 row = {"i": i, **cell.pour(target, args.start_volume)}

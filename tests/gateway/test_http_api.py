@@ -233,6 +233,15 @@ def test_the_same_seed_gives_the_same_pour_after_a_reset(client: TestClient) -> 
         assert client.post("/reset").status_code == 200
     assert results[0][0] > 1.0  # something was poured
     assert results[0] == results[1]
+    # a reset with another seed draws other per-pour variations; a bad seed is a 422 naming it
+    reseeded = client.post("/reset", json={"seed": 12345})
+    assert reseeded.status_code == 200 and reseeded.json()["seed"] == 12345
+    _prepare_pour(client)
+    plan = pour_plan(client.get("/cell").json(), stop_deg=10.0, speed_deg_s=2.0, hold_s=0.5)
+    ex = run(client, {"kind": "pour", "plan": plan, "source": "media_bottle", "receiver": "flask_1"})
+    assert ex["status"] == "succeeded" and (ex["poured_ml"], ex["spilled_ml"]) != results[0]
+    bad = client.post("/reset", json={"seed": -1})
+    assert bad.status_code == 422 and "seed" in bad.text
 
 
 def test_unreachable_pour_plan_is_422_before_any_motion(client: TestClient) -> None:

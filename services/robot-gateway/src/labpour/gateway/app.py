@@ -16,6 +16,7 @@ import numpy as np
 from fastapi import APIRouter, FastAPI, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, Field
 
 from labpour.core.app import create_app as create_service_app
 from labpour.core.contracts.gateway import (
@@ -282,14 +283,19 @@ async def unlock(request: Request) -> dict[str, Any]:
     return {"released": released, "safety_mode": gw.twin.robot.safety_mode}
 
 
+class ResetRequest(BaseModel):
+    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="New seed of the twin's per-pour variations "
+                             "(default: keep the current one, so the same pours repeat after a reset).")
+
+
 @router.post("/reset", summary="Back to the cell's start conditions")
-async def reset(request: Request) -> dict[str, Any]:
+async def reset(request: Request, body: ResetRequest | None = None) -> dict[str, Any]:
     gw = _gateway(request)
     gw.twin_only("POST /reset")
     if gw.executor.busy:
         raise ProblemError(409, "an execution is running or queued; POST /stop first", field="body")
-    await run_in_threadpool(gw.twin.reset)
-    return {"reset": True, "state": gw.twin.state()}
+    await run_in_threadpool(gw.twin.reset, body.seed if body else None)
+    return {"reset": True, "seed": gw.twin.seed, "state": gw.twin.state()}
 
 
 @router.get("/state", summary="Robot, gripper, held object and every container's liquid")

@@ -123,7 +123,10 @@ class Twin:
                        "operations": OPERATIONS["heater"]},
         }
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """Back to the start conditions; ``seed`` (if given) replaces the seed of the per-pour variations."""
+        if seed is not None:
+            self.seed = seed
         self.runner.stop()
         self.robot.unlock()
         with self.cell.lock:

@@ -103,5 +103,6 @@ def unlock() -> Call[Any]:
     return Call("POST", "/unlock", parse_json)
 
 
-def reset() -> Call[Any]:
-    return Call("POST", "/reset", parse_json)
+def reset(seed: int | None = None) -> Call[Any]:
+    """Twin only: back to the start conditions; ``seed`` re-seeds the twin's per-pour variations."""
+    return Call("POST", "/reset", parse_json, json=None if seed is None else {"seed": seed})
