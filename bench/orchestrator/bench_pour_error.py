@@ -77,8 +77,9 @@ class Cell:
         self.move(BOTTLE, "heater", "decapper")
         self.device("decapper", "open")
 
-    def estimate(self) -> tuple[float, float, int]:
-        """As the orchestrator's estimate step: a second view when the first is not confident."""
+    def estimate(self) -> tuple[float | None, float, int]:
+        """As the orchestrator's estimate step: a second view when the first is not confident or finds no vessel
+        (then the second is estimated alone). (None, 0, views) when neither view finds the bottle."""
         images: list[str] = []
         intrinsics = None
         estimate = None
@@ -86,12 +87,19 @@ class Cell:
             view = self.gateway.send(gw.camera_view(BOTTLE, view=number))
             images.append(vision_api.encode_image(view.png))
             intrinsics = view.intrinsics or intrinsics
-            estimate = self.vision.send(vision_api.estimate_volume(EstimateVolumeRequest(
-                images_base64=images, vessel=BOTTLE_CONTAINER,
-                intrinsics=CameraIntrinsics(**intrinsics) if intrinsics else None)))
+            try:
+                estimate = self.vision.send(vision_api.estimate_volume(EstimateVolumeRequest(
+                    images_base64=images, vessel=BOTTLE_CONTAINER,
+                    intrinsics=CameraIntrinsics(**intrinsics) if intrinsics else None)))
+            except ServiceError as exc:
+                if exc.status != 422:
+                    raise
+                images.pop()  # no vessel found in this view
+                continue
             if estimate.vessel_found and estimate.vessel_confidence >= MIN_CONFIDENCE:
                 break
-        assert estimate is not None
+        if estimate is None:
+            return None, 0.0, 2
         return estimate.volume_ml, estimate.vessel_confidence, len(images)
 
     def pour(self, target_ml: float, plan_from: str = "vision") -> dict[str, Any]:
@@ -99,6 +107,9 @@ class Cell:
         estimated, confidence, views = self.estimate()
         row: dict[str, Any] = {"target_ml": target_ml, "true_start_ml": true_start, "estimated_start_ml": estimated,
                                "confidence": confidence, "views": views, "planned_from": plan_from}
+        if estimated is None and plan_from != "true":
+            # the orchestrator would hand this pour to the operator (waitingForOperator)
+            return {**row, "status": "refused", "reason": "no vessel found in either camera view"}
         try:
             plan = self.planner.send(pl.plan_pour(PlanPourRequest(
                 container=BOTTLE_CONTAINER, receiver=FLASK_CONTAINER,
@@ -137,7 +148,9 @@ def summary(rows: list[dict[str, Any]], targets: list[float]) -> str:
         poured = [r for r in mine if r.get("status", "poured") == "poured"]
         refused = [r for r in mine if r.get("status") == "refused"]
         starts = [r["true_start_ml"] for r in mine]
-        est = math.sqrt(statistics.mean((r["estimated_start_ml"] - r["true_start_ml"]) ** 2 for r in mine))
+        seen = [r for r in mine if r["estimated_start_ml"] is not None]
+        est = math.sqrt(statistics.mean((r["estimated_start_ml"] - r["true_start_ml"]) ** 2 for r in seen)) \
+            if seen else math.nan
         errors = [r["error_ml"] for r in poured]
         rmse = math.sqrt(statistics.mean(e * e for e in errors)) if errors else None
         lines.append(
@@ -189,7 +202,7 @@ def main() -> None:
                 row["wall_s"] = round(time.monotonic() - started, 3)
                 append(results, row)
                 head = (f"[{n}/{len(todo)}] target {target:g} mL from {row['true_start_ml']:.0f} mL "
-                        f"(estimated {row['estimated_start_ml']:.0f}): ")
+                        f"(estimated {row['estimated_start_ml'] or math.nan:.0f}): ")
                 if row["status"] == "refused":
                     print(head + f"refused: {row['reason']}", flush=True)
                 else:
