@@ -340,15 +340,13 @@ class Cell:
         drop = calibrated_rim_drop_m(source.name, receiver.container_name)
         return DEFAULT_POUR_CLEARANCE_M if drop is None else drop
 
-    def pour_exit_point(self, source: Container, receiver: CellObject, clearance_m: float | None = None) -> np.ndarray:
+    def pour_exit_point(self, source: Container, receiver: CellObject) -> np.ndarray:
         """Where a pour of ``source`` into ``receiver`` starts its exit point (world).
 
         The landing rule: the receiver's opening centre lies the source's ``pour_landing_offset_m`` beyond
-        the exit point along the pour direction (0 where not measured), ``clearance_m`` below it
-        (default ``pour_clearance_m``).
+        the exit point along the pour direction (0 where not measured), ``pour_clearance_m`` below it.
         """
-        if clearance_m is None:
-            clearance_m = self.pour_clearance_m(source, receiver)
+        clearance_m = self.pour_clearance_m(source, receiver)
         centre, _ = self.receiver_opening(receiver)
         offset = source.pour_landing_offset_m or 0.0
         return centre + UP * clearance_m - self.pour_direction(receiver) * offset
@@ -361,7 +359,7 @@ class Cell:
         """Horizontal direction a pour into ``receiver`` tips the opening to (about ``pour_axis``)."""
         return np.cross(self.pour_axis(receiver), UP)
 
-    def pour_start_tcp(self, source: CellObject, receiver: CellObject, clearance_m: float | None = None) -> list[float]:
+    def pour_start_tcp(self, source: CellObject, receiver: CellObject) -> list[float]:
         """TCP pose with ``source`` at its catalogue pour-start tilt, exit point at ``pour_exit_point``."""
         assert source.container is not None
         tilt = source.container.pour_start_tilt_rad
@@ -369,7 +367,7 @@ class Cell:
         upright = np.column_stack([self.pour_direction(receiver), self.pour_axis(receiver), UP])
         rot = upright @ pin.exp3(np.array([0.0, tilt, 0.0]))
         exit_c = source.container.liquid_exit_point(tilt)
-        origin = self.pour_exit_point(source.container, receiver, clearance_m) - rot @ exit_c
+        origin = self.pour_exit_point(source.container, receiver) - rot @ exit_c
         return se3_to_pose(self.grasp_tcp(source, pin.SE3(rot, origin)))
 
     def location_occupant(self, location: str) -> str | None:
