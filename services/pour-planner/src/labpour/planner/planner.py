@@ -131,10 +131,9 @@ class PairModel:
         span = self.box.high - self.box.low
         u = self.box.unit(np.array([start, angle, hold]))[0]
         near = False
-        names = ("start volume", "stop angle", "hold time")
-        for i, name in enumerate(names):
-            if i == 1:
-                continue  # the angles simulated depend on the start volume: checked locally below
+        # start volume and hold against the whole pool; the stop angle below, against the angles simulated from
+        # about this start volume (they depend on it)
+        for i, name in ((0, "start volume"), (2, "hold time")):
             if span[i] > 0 and (u[i] < EDGE_FRACTION or u[i] > 1 - EDGE_FRACTION):
                 near = True
                 warnings.append(f"{name} is at the edge of the simulated range "

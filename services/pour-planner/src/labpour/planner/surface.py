@@ -40,14 +40,18 @@ class Box:
 class StaticPour:
     """Volume above the exit lip at an angle: what a very slow pour would deliver (from the catalogue geometry)."""
 
-    def __init__(self, container: str, max_angle_deg: float) -> None:
+    def __init__(self, container: str, max_angle_deg: float, points: int = 121) -> None:
         c = get_container(container)
-        self.angles = np.linspace(0.0, max(1.0, max_angle_deg), 121)
+        self.angles = np.linspace(0.0, max(1.0, max_angle_deg), points)
         self.retained = np.array([c.retained_volume_ml(c.pour_start_tilt_rad + math.radians(a)) for a in self.angles])
         self.retained = np.minimum.accumulate(self.retained)  # numerically non-increasing
 
     def __call__(self, start_ml: FloatArray, angle_deg: FloatArray) -> FloatArray:
         return np.maximum(0.0, start_ml - np.interp(angle_deg, self.angles, self.retained))
+
+    def onset_deg(self, start_ml: float) -> float:
+        """The angle at which ``start_ml`` reaches the exit lip (interpolated in the table)."""
+        return float(np.interp(start_ml, self.retained[::-1], self.angles[::-1]))
 
 
 class MonotoneSurface:
@@ -83,14 +87,12 @@ class MonotoneSurface:
         excess = self.static(x[:, 0], x[:, 1]) / self.scale
         flowing = excess[excess > 0]
         knots = np.quantile(flowing, EXCESS_QUANTILES) if len(flowing) >= 10 else np.zeros(0)
-        best: tuple[float, FloatArray] | None = None
-        for candidate in ([np.zeros(0), knots] if knots.size and len(x) >= 50 else [knots]):
-            self.excess_knots = candidate
-            error = self._cv_rmse(x, y) if knots.size and len(x) >= 50 else 0.0
-            if best is None or error < best[0]:
-                best = (error, candidate)
-        assert best is not None
-        self.excess_knots = best[1]
+        self.excess_knots = knots
+        if knots.size and len(x) >= 50:  # enough rows to cross-validate
+            with_hinges = self._cv_rmse(x, y)
+            self.excess_knots = np.zeros(0)
+            if self._cv_rmse(x, y) > with_hinges:
+                self.excess_knots = knots
         self.coef = self._solve(x, y)
         return self
 

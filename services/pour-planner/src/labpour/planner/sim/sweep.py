@@ -37,6 +37,7 @@ from labpour.core.containers import get_container
 from labpour.planner.pool import Pool
 from labpour.planner.sim.engine import engine_version, run_pour_subprocess
 from labpour.planner.sim.scene import PourSpec
+from labpour.planner.surface import StaticPour
 
 DEFAULT_RECEIVER = "Cell_Flask_160mL"
 
@@ -51,19 +52,14 @@ class Range:
 
 
 @lru_cache(maxsize=8)
-def _retained_table(container: str) -> tuple[np.ndarray, np.ndarray]:
-    """Retained volume (mL) over pour angles 0-90° past the start tilt, 0.25° apart (non-increasing)."""
-    c = get_container(container)
-    angles = np.arange(0.0, 90.0 + 1e-9, 0.25)
-    retained = np.array([c.retained_volume_ml(c.pour_start_tilt_rad + math.radians(a)) for a in angles])
-    return angles, np.minimum.accumulate(retained)
+def _static_pour(container: str) -> StaticPour:
+    return StaticPour(container, 90.0, points=361)  # 0.25° steps
 
 
 def flow_onset_deg(container: str, start_volume_ml: float) -> float:
     """Pour angle past the catalogue start tilt at which ``start_volume_ml`` reaches the exit lip (quasi-static,
     from the catalogue geometry; interpolated on a 0.25° table so a design of hundreds of pours is quick)."""
-    angles, retained = _retained_table(container)
-    return float(np.interp(start_volume_ml, retained[::-1], angles[::-1]))
+    return _static_pour(container).onset_deg(start_volume_ml)
 
 
 @dataclass(frozen=True)
@@ -123,7 +119,7 @@ class ContainerDesign:
 # volume above ~100 mL in ours (onset from the catalogue geometry: 500 mL 0.7 deg, 400 mL 5.2, 300 mL 9.8,
 # 200 mL 14.6, 100 mL 19.3), so most of those pours gush. "Gibco_500mL@onset" sweeps the stop angle from 1 deg before
 # to 16 deg past each start volume's onset instead, in the same scene (receiver placed for up to 90 deg), where the
-# 5-100 mL a media change asks for are poured; the pool's bottle pours after the first 190 come from it.
+# 5-100 mL a media change asks for are poured; the pool's bottle pours after the first 187 come from it.
 DESIGNS = {
     "Cell_Flask_160mL": ContainerDesign("Cell_Flask_160mL", Range(15, 145), Range(2, 50), Range(0.2, 1.8),
                                         10.0, 0.0025, get_container("Cell_Flask_160mL").pour_landing_offset_m),
