@@ -40,6 +40,20 @@ def test_change_media(cell: Cell) -> None:
         before["waste"]["liquid_ml"] + sum(e["result"]["received_ml"] for e in empties), abs=0.5)
     estimates = [s for s in run["steps"] if s["kind"] == "estimate"]
     assert len(estimates) == 2 and all(e["result"]["volume_ml"] > 0 for e in estimates)
+    for estimate in estimates:
+        # The camera sharpened the inventory's belief: the fused volume lies between the two, and is surer than either.
+        r = estimate["result"]
+        low, high = sorted((r["camera_volume_ml"], r["prior_volume_ml"]))
+        assert low - 1e-6 <= r["volume_ml"] <= high + 1e-6, r
+        assert r["volume_sd_ml"] <= min(r["prior_sd_ml"], r["camera_sd_ml"]) + 1e-6, r
+    plans = [s for s in run["steps"] if s["kind"] == "plan"]
+    assert [p["result"]["start_volume_ml"] for p in plans] == [e["result"]["volume_ml"] for e in estimates]
+    record = {i["name"]: i for i in cell.orchestrator.get("/inventory").json()["items"]}
+    # The media bottle's belief after the pour: the fused start less the plan's predicted pour, less sure by its sd.
+    media_estimate, media_pour = estimates[1]["result"], pours[1]["result"]
+    assert record["media_bottle"]["volume_ml"] == pytest.approx(
+        media_estimate["volume_ml"] - media_pour["expected_poured_ml"], abs=1e-2)
+    assert record["media_bottle"]["volume_sd_ml"] > media_estimate["volume_sd_ml"]
     assert_each_action_once(cell, run)
     # The record of the run's effects: the journal names the run for each inventory change it made.
     changes = cell.orchestrator.get("/inventory/changes", params={"limit": 1000}).json()

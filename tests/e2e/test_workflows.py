@@ -33,10 +33,13 @@ def assert_pours_recorded(run: dict) -> None:
 
 
 def assert_record_matches_truth(cell: Cell, truth: dict, names: list[str]) -> None:
-    """The orchestrator's inventory says what the twin holds: volume, place and cap of each object."""
+    """The orchestrator's inventory says what the twin holds: place and cap exactly, the volume within three
+    standard deviations of the belief (the record moves planned volumes, not the twin's)."""
     record = {i["name"]: i for i in cell.orchestrator.get("/inventory").json()["items"]}
     for name in names:
-        assert record[name]["volume_ml"] == pytest.approx(truth[name]["liquid_ml"], abs=0.5), name
+        believed = record[name]
+        assert believed["volume_ml"] == pytest.approx(truth[name]["liquid_ml"], abs=3 * believed["volume_sd_ml"] + 1.0), \
+            (name, believed, truth[name]["liquid_ml"])
         assert record[name]["location"] == truth[name]["location"], name
         assert record[name]["capped"] == truth[name]["capped"], name
 

@@ -40,7 +40,12 @@ def test_workflows_are_declared_with_preconditions_and_effects(client: TestClien
     pours = [s for s in change["steps"] if s["kind"] == "pour"]
     assert len(pours) == 2
     assert all(s["preconditions"] and s["effects"] for s in pours)
-    assert any("flask.volume_ml += @received_ml" in e for s in pours for e in s["effects"])
+    # The inventory moves what the plan predicts, with the plan's uncertainty.
+    assert all("flask.volume_ml += @expected_received_ml" in s["effects"] for s in pours)
+    assert all("flask.volume_sd_ml ⊕= @moved_sd_ml" in s["effects"] for s in pours)
+    estimates = [s for s in change["steps"] if s["kind"] == "estimate"]
+    assert all("media.volume_ml = @volume_ml" in s["effects"] or "wash.volume_ml = @volume_ml" in s["effects"]
+               for s in estimates)
     assert client.get("/workflows/nope").status_code == 404
 
 
@@ -78,6 +83,19 @@ def test_inventory_corrections_are_validated_and_journalled(client: TestClient) 
     assert changes[0]["changes"]["volume_ml"] == {"from": 400.0, "to": 350.0}
     items = {i["name"]: i for i in client.get("/inventory").json()["items"]}
     assert items["flask_1"]["capacity_ml"] > 100 and items["flask_1"]["location"] == "incubator_shelf_1"
+
+
+def test_entered_volumes_carry_an_uncertainty_a_person_can_set(client: TestClient) -> None:
+    stock_cell(client)
+    items = {i["name"]: i for i in client.get("/inventory").json()["items"]}
+    assert items["media_bottle"]["volume_sd_ml"] == 8.0  # 2 % of 400 mL, the default for an entered volume
+    assert items["flask_2"]["volume_sd_ml"] == 0.0  # an empty flask is known to be empty
+    corrected = client.patch("/inventory/media_bottle", json={"volume_ml": 300.0}).json()
+    assert corrected["volume_sd_ml"] == 6.0
+    weighed = client.patch("/inventory/media_bottle", json={"volume_ml": 301.0, "volume_sd_ml": 0.5}).json()
+    assert (weighed["volume_ml"], weighed["volume_sd_ml"]) == (301.0, 0.5)
+    reply = client.patch("/inventory/media_bottle", json={"volume_sd_ml": -1})
+    assert reply.status_code == 422 and reply.json()["errors"][0]["field"] == "body.volume_sd_ml"
 
 
 def test_replayed_post_returns_the_same_run_and_queue_is_visible(tmp_path) -> None:

@@ -39,6 +39,7 @@ from labpour.core.idempotency import IDEMPOTENCY_HEADER
 from labpour.core.problems import ProblemError
 from labpour.orchestrator import __version__
 from labpour.orchestrator import inventory as inv
+from labpour.orchestrator.belief import entered_sd_ml
 from labpour.orchestrator.engine import Engine
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.steps import StepHandlers
@@ -107,6 +108,10 @@ def workflow_info(wf: Workflow) -> WorkflowInfo:
 
 def _state(request: Request) -> tuple[Store, Engine, StepHandlers]:
     return request.app.state.store, request.app.state.engine, request.app.state.handlers
+
+
+def _entered_sd_ml(volume_ml: float, request: Request) -> float:
+    return float(entered_sd_ml(volume_ml, request.app.state.handlers.settings.entered_volume_sd_fraction))
 
 
 def _get_run(session: Any, run_id: str) -> RunRow:
@@ -388,7 +393,10 @@ def correct_inventory(name: str, body: InventoryCorrection, request: Request) ->
     store, _, _ = _state(request)
     changes = body.model_dump(exclude_none=True, exclude={"note"})
     if not changes:
-        raise ProblemError(422, "Give at least one of volume_ml, location, contents, capped", field="body")
+        raise ProblemError(422, "Give at least one of volume_ml, volume_sd_ml, location, contents, capped",
+                           field="body")
+    if "volume_ml" in changes:
+        changes.setdefault("volume_sd_ml", _entered_sd_ml(changes["volume_ml"], request))
     with store.write() as session:
         row = session.get(InventoryRow, name)
         if row is None:
@@ -425,6 +433,8 @@ def put_inventory(name: str, body: InventoryEntry, request: Request) -> Inventor
             if active is not None and active.status not in TERMINAL_STATUSES:
                 raise ProblemError(409, f"{name} is in use by run {row.reserved_by}", field="path.name")
         fields = body.model_dump(exclude={"note"})
+        if fields["volume_sd_ml"] is None:
+            fields["volume_sd_ml"] = _entered_sd_ml(body.volume_ml, request)
         if row is None:
             row = InventoryRow(name=name, capacity_ml=capacity, updated_at=utcnow(), **fields)
             session.add(row)

@@ -21,6 +21,7 @@ from labpour.core.contracts.orchestrator import TERMINAL_STATUSES
 from labpour.orchestrator import inventory as inv
 from labpour.orchestrator import layout
 from labpour.orchestrator.background import BackgroundTask
+from labpour.orchestrator.belief import add_sd
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.store import InventoryRow, RunRow, StepRow, Store, utcnow
 from labpour.orchestrator.workflows import OPERATORS, WORKFLOWS, Condition, Effect, Step
@@ -274,6 +275,8 @@ class Engine:
                 new = value
             elif eff.op == "add":
                 new = getattr(row, eff.attr) + float(value)
+            elif eff.op == "rss":
+                new = add_sd(getattr(row, eff.attr) or 0.0, float(value))
             else:
                 new = getattr(row, eff.attr) - float(value)
             inv.apply_changes(session, row.name, {eff.attr: new}, f"run:{run.id}")

@@ -14,9 +14,10 @@ from sqlalchemy.orm import Session
 from labpour.core.containers import UnknownContainerError, get_container
 from labpour.core.contracts.orchestrator import InventoryChange, InventoryItem
 from labpour.orchestrator import layout
+from labpour.orchestrator.belief import entered_sd_ml
 from labpour.orchestrator.store import InventoryChangeRow, InventoryRow, utcnow
 
-EDITABLE = ("volume_ml", "location", "contents", "capped")
+EDITABLE = ("volume_ml", "volume_sd_ml", "location", "contents", "capped")
 
 
 def capacity_ml(container: str, fallback: float | None = None) -> float:
@@ -45,7 +46,8 @@ def classify(name: str, container: str, liquid_ml: float, confluence: float | No
 
 def item_of(row: InventoryRow) -> InventoryItem:
     return InventoryItem(name=row.name, kind=row.kind, container=row.container, location=row.location,  # type: ignore[arg-type]
-                         contents=row.contents, volume_ml=round(row.volume_ml, 3), capacity_ml=row.capacity_ml,
+                         contents=row.contents, volume_ml=round(row.volume_ml, 3),
+                         volume_sd_ml=round(row.volume_sd_ml or 0.0, 3), capacity_ml=row.capacity_ml,
                          capped=row.capped, reserved_by=row.reserved_by, updated_at=row.updated_at)
 
 
@@ -70,8 +72,9 @@ def _find_capacity(cell: Any, name: str) -> float | None:
 
 
 def seed_from_state(session: Session, state: dict[str, Any], devices: dict[str, Any] | None,
-                    cell: dict[str, Any] | None = None) -> int:
-    """Fill an empty inventory from the gateway's state; returns the number of items added."""
+                    cell: dict[str, Any] | None = None, sd_fraction: float = 0.0) -> int:
+    """Fill an empty inventory from the gateway's state; returns the number of items added. The cell's
+    start volumes are taken as entered by a person: known to ``sd_fraction`` of themselves."""
     if session.scalar(select(InventoryRow.name).limit(1)) is not None:
         return 0
     now = utcnow()
@@ -87,7 +90,8 @@ def seed_from_state(session: Session, state: dict[str, Any], devices: dict[str, 
         except LookupError:
             capacity = None
         session.add(InventoryRow(name=name, kind=kind, container=container, location=str(obj.get("location", "?")),
-                                 contents=contents, volume_ml=liquid, capacity_ml=capacity,
+                                 contents=contents, volume_ml=liquid,
+                                 volume_sd_ml=entered_sd_ml(liquid, sd_fraction), capacity_ml=capacity,
                                  capped=bool(obj.get("capped", True)), updated_at=now))
         session.add(InventoryChangeRow(at=now, name=name, source="seed:gateway",
                                        changes={"location": obj.get("location"), "volume_ml": liquid}))
@@ -97,6 +101,7 @@ def seed_from_state(session: Session, state: dict[str, Any], devices: dict[str, 
         volume, capacity = trypsin
         session.add(InventoryRow(name=layout.TRYPSIN, kind="reservoir", container=layout.TRYPSIN,
                                  location=layout.TRYPSIN, contents="trypsin", volume_ml=volume,
+                                 volume_sd_ml=entered_sd_ml(volume, sd_fraction),
                                  capacity_ml=capacity, capped=True, updated_at=now))
         added += 1
     return added
@@ -123,7 +128,7 @@ def apply_changes(session: Session, name: str, changes: dict[str, Any], source: 
         if key not in EDITABLE and key != "reserved_by":
             raise ValueError(f"{key} cannot be changed")
         before = getattr(row, key)
-        if key == "volume_ml":
+        if key in ("volume_ml", "volume_sd_ml"):
             value = max(0.0, float(value))
         if before != value:
             setattr(row, key, value)

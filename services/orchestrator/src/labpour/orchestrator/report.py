@@ -139,8 +139,11 @@ def volumes_figure(rows: list[dict[str, Any]], pours: list[dict[str, Any]], path
     if rows:
         labels = [r["step"].split(".")[0] for r in rows]
         x = range(len(rows))
-        axes[0].bar([i - 0.2 for i in x], [r["estimated_ml"] for r in rows], 0.4, label="estimated (vision)")
-        axes[0].bar([i + 0.2 for i in x], [r["true_ml"] or 0 for r in rows], 0.4, label="twin's true volume")
+        axes[0].bar([i - 0.3 for i in x], [r["camera_ml"] for r in rows], 0.2, label="camera (vision)")
+        axes[0].bar([i - 0.1 for i in x], [r["prior_ml"] or 0 for r in rows], 0.2, label="inventory before")
+        axes[0].bar([i + 0.1 for i in x], [r["believed_ml"] for r in rows], 0.2, label="fused (planned from)",
+                    yerr=[r["believed_sd_ml"] or 0 for r in rows], capsize=3)
+        axes[0].bar([i + 0.3 for i in x], [r["true_ml"] or 0 for r in rows], 0.2, label="twin's true volume")
         axes[0].set_xticks(list(x), labels, fontsize=7, rotation=15)
         axes[0].set_ylabel("mL")
         axes[0].set_title("volume estimates vs the twin")
@@ -212,7 +215,10 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
                 true_ml = step["result"].get("twin_true_volume_ml")
                 if true_ml is None:
                     true_ml = true_volume_before(record, step["index"], name)
-                estimates.append({"step": step["id"], "estimated_ml": step["result"]["volume_ml"], "true_ml": true_ml})
+                result = step["result"]
+                estimates.append({"step": step["id"], "camera_ml": result.get("camera_volume_ml", result["volume_ml"]),
+                                  "prior_ml": result.get("prior_volume_ml"), "believed_ml": result["volume_ml"],
+                                  "believed_sd_ml": result.get("volume_sd_ml"), "true_ml": true_ml})
                 cam = camera_figure(step["result"].get("views", []), record.images,
                                     out / f"{wf}-{step['index']:03d}-camera.png")
                 if cam:
@@ -248,9 +254,10 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
             f"<tr><td>{html.escape(wf)}</td><td>{html.escape(run['status'])}</td><td>{record.wall_s:.1f}</td>"
             f"<td>{sim:.1f}</td><td>{PAPER_WORKFLOW_S.get(wf, float('nan')):.1f}</td></tr>")
         est_rows = "".join(
-            f"<tr><td>{html.escape(e['step'])}</td><td>{e['estimated_ml']:.1f}</td>"
-            f"<td>{_fmt(e['true_ml'], '.1f')}</td>"
-            f"<td>{_fmt(None if e['true_ml'] is None else e['estimated_ml'] - e['true_ml'], '+.1f')}</td></tr>"
+            f"<tr><td>{html.escape(e['step'])}</td><td>{e['camera_ml']:.1f}</td><td>{_fmt(e['prior_ml'], '.1f')}</td>"
+            f"<td>{e['believed_ml']:.1f} ± {_fmt(e['believed_sd_ml'], '.1f')}</td><td>{_fmt(e['true_ml'], '.1f')}</td>"
+            f"<td>{_fmt(None if e['true_ml'] is None else e['camera_ml'] - e['true_ml'], '+.1f')}</td>"
+            f"<td>{_fmt(None if e['true_ml'] is None else e['believed_ml'] - e['true_ml'], '+.1f')}</td></tr>"
             for e in estimates)
         pour_rows = "".join(
             f"<tr><td>{html.escape(p['step'])}</td><td>{p['target_ml']:.1f}</td><td>{p['planned_ml']:.1f}</td>"
@@ -268,7 +275,8 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
             body.append("<p>Cell analysis: <code>" + html.escape(json.dumps(
                 {k: v for k, v in analysis.items() if not isinstance(v, dict | list)})) + "</code></p>")
         if est_rows:
-            body.append("<table><tr><th>estimate</th><th>estimated mL</th><th>twin mL</th><th>error</th></tr>"
+            body.append("<table><tr><th>estimate</th><th>camera mL</th><th>inventory before mL</th>"
+                        "<th>fused mL (± sd)</th><th>twin mL</th><th>camera error</th><th>fused error</th></tr>"
                         f"{est_rows}</table>")
         if pour_rows:
             body.append("<table><tr><th>pour</th><th>target mL</th><th>planned mL</th><th>received mL</th>"

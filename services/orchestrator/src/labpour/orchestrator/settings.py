@@ -32,4 +32,11 @@ class OrchestratorSettings(ServiceSettings):
     execution_timeout_s: float = Field(600.0, gt=0, description="Wall-clock limit for one gateway execution.")
     min_volume_confidence: float = Field(0.5, ge=0, le=1, description="Below this a volume estimate is repeated "
                                                                       "from a second view; two low → operator.")
+    entered_volume_sd_fraction: float = Field(
+        0.02, ge=0, le=1, description="Uncertainty (standard deviation, as a fraction) of a volume a person entered or "
+                                      "the cell's start state gave; 0.02 suits a supplier-filled bottle, a reading off "
+                                      "a bottle's graduation is coarser.")
+    max_volume_disagreement_sigma: float = Field(
+        4.0, gt=0, description="A camera estimate further than this many standard deviations from the believed "
+                               "volume stops the run for the operator (a swapped bottle, a wrong record).")
     engine: bool = Field(True, description="Run the step engine in this process (off: API only).")

@@ -32,6 +32,7 @@ from labpour.core.contracts.planner import PlanPourRequest, PlanPourResponse
 from labpour.core.contracts.vision import AnalyzeCellsRequest, CameraIntrinsics, EstimateVolumeRequest
 from labpour.orchestrator import inventory as inv
 from labpour.orchestrator import layout
+from labpour.orchestrator.belief import Belief, add_sd, fuse, sd_of_interval
 from labpour.orchestrator.engine import StepError, StepOutcome
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.store import InventoryRow, RunRow, StepRow, Store, WebhookRow, new_id, utcnow
@@ -79,7 +80,7 @@ class StepHandlers:
                 return
         state, devices, cell = await self._cell_state()
         with self.store.write() as session:
-            added = inv.seed_from_state(session, state, devices, cell)
+            added = inv.seed_from_state(session, state, devices, cell, self.settings.entered_volume_sd_fraction)
         log.info("inventory seeded from the gateway: %d items", added)
         self._seeded = True
 
@@ -99,7 +100,7 @@ class StepHandlers:
             for row in session.scalars(select(InventoryRow)):
                 session.delete(row)
             session.flush()
-            inv.seed_from_state(session, state, devices, cell)
+            inv.seed_from_state(session, state, devices, cell, self.settings.entered_volume_sd_fraction)
         self._seeded = True
 
     # ---- dispatch -------------------------------------------------------------------------------------
@@ -223,7 +224,8 @@ class StepHandlers:
         outcome = execution.result or {}
         volumes = ("source_before_ml", "source_after_ml", "receiver_before_ml", "receiver_after_ml")
         if all(isinstance(outcome.get(k), int | float) for k in volumes):
-            # The twin's own before/after volumes: what left the source and what arrived.
+            # The twin's own before/after volumes: what left the source and what arrived (for comparison
+            # with the plan; the inventory moves the plan's expected volumes).
             result["poured_ml"] = round(outcome["source_before_ml"] - outcome["source_after_ml"], 3)
             result["received_ml"] = round(outcome["receiver_after_ml"] - outcome["receiver_before_ml"], 3)
             result["spilled_ml"] = round(max(result["poured_ml"] - result["received_ml"], 0.0), 3)
@@ -265,8 +267,11 @@ class StepHandlers:
         def build() -> dict[str, Any]:
             a = self.resolve(run, step.args)
             return {"kind": "empty", "source": a["source"], "receiver": a["receiver"]}
+        with self.store.read() as session:
+            believed = session.get(InventoryRow, self.resolve(run, step.args["source"]))
+            moved = (believed.volume_ml, believed.volume_sd_ml) if believed else (0.0, 0.0)
         execution = await self._execute(run, idx, key, build)
-        return self._outcome(execution)
+        return self._outcome(execution, {"expected_poured_ml": round(moved[0], 3), "moved_sd_ml": round(moved[1], 3)})
 
     async def _do_pour(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
         prior = self._prior(run.id)
@@ -277,9 +282,19 @@ class StepHandlers:
         def build() -> dict[str, Any]:
             a = self.resolve(run, step.args)
             return {"kind": "pour", "plan": plan, "source": a["source"], "receiver": a["receiver"]}
+        with self.store.read() as session:
+            source = session.get(InventoryRow, self.resolve(run, step.args["source"]))
+            source_sd = source.volume_sd_ml if source else 0.0
         execution = await self._execute(run, idx, key, build)
-        return self._outcome(execution, {"target_ml": plan["target_volume_ml"],
-                                         "predicted_received_ml": plan["predicted_received_ml"]})
+        # What the inventory moves: the plan's prediction (a real cell measures nothing of the pour itself).
+        # The moved volume is as uncertain as the plan and as the source's volume: a pour to a fixed angle
+        # moves more from a fuller container.
+        return self._outcome(execution, {
+            "moved_sd_ml": round(add_sd(plan["uncertainty"]["std_ml"], source_sd), 3),
+            "target_ml": plan["target_volume_ml"], "predicted_received_ml": plan["predicted_received_ml"],
+            "expected_poured_ml": round(plan["predicted_received_ml"] + plan["predicted_spill_ml"], 3),
+            "expected_received_ml": round(plan["predicted_received_ml"], 3),
+            "expected_sd_ml": round(plan["uncertainty"]["std_ml"], 3)})
 
     # ---- computing steps ------------------------------------------------------------------------------
 
@@ -310,8 +325,8 @@ class StepHandlers:
                                    "method": analysis.method})
 
     async def _do_estimate(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
-        """Camera → vision. A low-confidence estimate gets a second view (both averaged, as in the
-        paper); still low → the operator decides."""
+        """Camera → vision, fused with the inventory's belief. A low-confidence estimate gets a second
+        view (both averaged, as in the paper); still low, or far from the belief → the operator decides."""
         name = self.resolve(run, step.args["object"])
         container = self._item(name).container
         pngs: list[bytes] = []
@@ -357,24 +372,36 @@ class StepHandlers:
             views.append({"image": image, "volume_ml": per_image.volume_ml, "confidence": per_image.vessel_confidence,
                           "interval_ml": [per_image.interval_low_ml, per_image.interval_high_ml], "masks": masks})
         with self.store.read() as session:
-            believed = session.get(InventoryRow, name)
-        return StepOutcome(result={"object": name, "container": container, "volume_ml": round(estimate.volume_ml, 3),
-                                   "interval_ml": [estimate.interval_low_ml, estimate.interval_high_ml],
-                                   "confidence": estimate.vessel_confidence, "views_used": len(estimate.images),
-                                   "model_variant": estimate.model_variant, "views": views,
-                                   "twin_true_volume_ml": twin_truth,
-                                   "inventory_volume_ml": believed.volume_ml if believed else None})
+            row = session.get(InventoryRow, name)
+            prior = Belief(row.volume_ml, row.volume_sd_ml) if row else None
+        camera_sd = sd_of_interval(estimate.interval_low_ml, estimate.interval_high_ml, estimate.interval_confidence)
+        fused = fuse(prior, estimate.volume_ml, camera_sd) if prior else None
+        if prior and fused and fused.disagreement_sigma > self.settings.max_volume_disagreement_sigma:
+            raise StepError(f"the camera reads {estimate.volume_ml:.0f} mL in {name} (sd {camera_sd:.0f} mL), the "
+                            f"inventory believes {prior.volume_ml:.0f} ± {prior.sd_ml:.0f} mL: "
+                            f"{fused.disagreement_sigma:.1f} sd apart; check {name} and correct the inventory")
+        belief = fused.belief if fused else Belief(estimate.volume_ml, camera_sd)
+        return StepOutcome(result={
+            "object": name, "container": container,
+            "volume_ml": round(belief.volume_ml, 3), "volume_sd_ml": round(belief.sd_ml, 3),
+            "camera_volume_ml": round(estimate.volume_ml, 3), "camera_sd_ml": round(camera_sd, 3),
+            "interval_ml": [estimate.interval_low_ml, estimate.interval_high_ml],
+            "prior_volume_ml": round(prior.volume_ml, 3) if prior else None,
+            "prior_sd_ml": round(prior.sd_ml, 3) if prior else None,
+            "camera_weight": round(fused.camera_weight, 4) if fused else 1.0,
+            "disagreement_sigma": round(fused.disagreement_sigma, 3) if fused else None,
+            "confidence": estimate.vessel_confidence, "views_used": len(estimate.images),
+            "model_variant": estimate.model_variant, "views": views, "twin_true_volume_ml": twin_truth})
 
     def _confident(self, estimate: Any) -> bool:
         return bool(estimate.vessel_found) and estimate.vessel_confidence >= self.settings.min_volume_confidence
 
     async def _do_plan(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
         a = self.resolve(run, step.args)
-        prior = self._prior(run.id)
-        start = prior.get(step.args["start_from"], {}).get("volume_ml")
-        if start is None:
+        if step.args["start_from"] not in self._prior(run.id):
             raise StepError(f"no volume estimate from step {step.args['start_from']}")
-        start = float(start) - sum(float(prior.get(s, {}).get("poured_ml", 0.0)) for s in a.get("poured_before", []))
+        # The estimate set the belief; pours planned since have moved it.
+        start = self._item(a["source"]).volume_ml
         if "split_of" in a:
             target = start / float(a["split_of"])
         else:

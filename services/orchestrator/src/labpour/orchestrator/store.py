@@ -113,6 +113,7 @@ class InventoryRow(Base):
     location: Mapped[str] = mapped_column(String(100))
     contents: Mapped[str] = mapped_column(String(40))
     volume_ml: Mapped[float] = mapped_column(Float)
+    volume_sd_ml: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     capacity_ml: Mapped[float | None] = mapped_column(Float, nullable=True)
     capped: Mapped[bool] = mapped_column(Boolean, default=True)
     reserved_by: Mapped[str | None] = mapped_column(String(40), nullable=True)

@@ -7,7 +7,11 @@ inventory must meet before it runs and the effects it has on the inventory when 
 Object roles used in arguments, conditions and effects:
 ``flask`` (the run's flask), ``media``, ``wash``, ``waste``, ``trypsin`` and ``new_flask_1..3``.
 ``$name`` refers to a workflow parameter, ``@name`` to a value the step produced
-(e.g. ``@poured_ml``), ``{role}`` inside a string to the object's name.
+(e.g. ``@expected_poured_ml``), ``{role}`` inside a string to the object's name.
+
+Volumes in the inventory are beliefs (``labpour.orchestrator.belief``): a pour moves the volume its
+plan predicts and adds the plan's uncertainty; an estimate step fuses the camera with the belief.
+What the twin says was poured is recorded in the step's result for comparison, never applied.
 """
 
 from __future__ import annotations
@@ -35,11 +39,11 @@ class Condition:
 class Effect:
     role: str
     attr: str
-    op: str  # set | add | sub
+    op: str  # set | add | sub | rss (add in quadrature: independent uncertainties)
     value: Any
 
     def describe(self) -> str:
-        sign = {"set": "=", "add": "+=", "sub": "-="}[self.op]
+        sign = {"set": "=", "add": "+=", "sub": "-=", "rss": "⊕="}[self.op]
         return f"{self.role}.{self.attr} {sign} {self.value}"
 
 
@@ -84,6 +88,29 @@ def _module(name: str, steps: list[Step]) -> list[Step]:
         steps[0] = Step(first.id, first.module, first.kind, first.description, first.args, first.preconditions,
                         first.effects, safe_point=True)
     return steps
+
+
+# ---- volume effects ------------------------------------------------------------------------------------
+
+def _believe_estimate(role: str) -> tuple[Effect, ...]:
+    """The estimate step's fused volume replaces the belief."""
+    return (Effect(role, "volume_ml", "set", "@volume_ml"), Effect(role, "volume_sd_ml", "set", "@volume_sd_ml"))
+
+
+def _pour_planned(source: str, receiver: str) -> tuple[Effect, ...]:
+    """A pour moves what its plan predicts: the source loses the plan's certainty, the receiver gains the
+    moved volume's uncertainty (the plan's and the source's)."""
+    return (Effect(source, "volume_ml", "sub", "@expected_poured_ml"),
+            Effect(source, "volume_sd_ml", "rss", "@expected_sd_ml"),
+            Effect(receiver, "volume_ml", "add", "@expected_received_ml"),
+            Effect(receiver, "volume_sd_ml", "rss", "@moved_sd_ml"))
+
+
+def _tip_all(source: str, receiver: str) -> tuple[Effect, ...]:
+    """Tipping a container out moves all it was believed to hold; it is then empty."""
+    return (Effect(source, "volume_ml", "set", 0.0), Effect(source, "volume_sd_ml", "set", 0.0),
+            Effect(receiver, "volume_ml", "add", "@expected_poured_ml"),
+            Effect(receiver, "volume_sd_ml", "rss", "@moved_sd_ml"))
 
 
 # ---- modules (paper §5: the cell's reusable workflow modules) ----------------------------------------
@@ -158,7 +185,7 @@ def remove_liquid(tag: str) -> list[Step]:
         Step(f"{m}{tag}.empty", m, "empty", "Tip all liquid from the flask into the waste",
              {"source": _r("flask"), "receiver": _r("waste")},
              (Condition("flask", "capped", "==", False), Condition("flask", "volume_ml", ">", 0)),
-             (Effect("flask", "volume_ml", "sub", "@poured_ml"), Effect("waste", "volume_ml", "add", "@received_ml"))),
+             _tip_all("flask", "waste")),
     ])
 
 
@@ -182,14 +209,14 @@ def add_liquid(bottle: str, target_param: str, tag: str, heat: bool) -> list[Ste
              {"device": layout.DECAPPER, "operation": "open", "object": _r(bottle)},
              effects=(Effect(bottle, "capped", "set", False),)),
         Step(f"{m}{tag}.estimate", m, "estimate", f"Estimate the {bottle} bottle's volume from the camera",
-             {"object": _r(bottle)}),
+             {"object": _r(bottle)}, effects=_believe_estimate(bottle)),
         Step(f"{m}{tag}.plan", m, "plan", "Plan the pour about the liquid exit point (planner /plan-pour)",
              {"source": _r(bottle), "receiver": _r("flask"), "target_ml": target_param,
               "start_from": f"{m}{tag}.estimate"}),
         Step(f"{m}{tag}.pour", m, "pour", f"Pour {target_param} from the {bottle} bottle into the flask",
              {"source": _r(bottle), "receiver": _r("flask"), "plan_from": f"{m}{tag}.plan"},
              (Condition("flask", "capped", "==", False), Condition("flask", "location", "==", layout.FLASK_HOLDER)),
-             (Effect(bottle, "volume_ml", "sub", "@poured_ml"), Effect("flask", "volume_ml", "add", "@received_ml"))),
+             _pour_planned(bottle, "flask")),
         Step(f"{m}{tag}.close", m, "device", f"Screw the cap back on the {bottle} bottle",
              {"device": layout.DECAPPER, "operation": "close", "object": _r(bottle)},
              effects=(Effect(bottle, "capped", "set", True),)),
@@ -227,25 +254,22 @@ def split_into_three() -> list[Step]:
     m = "split-into-three"
     steps: list[Step] = [
         Step(f"{m}.estimate", m, "estimate", "Estimate the cell suspension's volume from the camera",
-             {"object": _r("flask")}),
+             {"object": _r("flask")}, effects=_believe_estimate("flask")),
     ]
     for i in (1, 2):
         role = f"new_flask_{i}"
         steps += [
             Step(f"{m}.{i}.plan", m, "plan", f"Plan the pour of a third into new flask {i}",
-                 {"source": _r("flask"), "receiver": _r(role), "split_of": 4 - i, "start_from": f"{m}.estimate",
-                  "poured_before": [f"{m}.{j}.pour" for j in range(1, i)]}),
+                 {"source": _r("flask"), "receiver": _r(role), "split_of": 4 - i, "start_from": f"{m}.estimate"}),
             Step(f"{m}.{i}.pour", m, "pour", f"Pour a third of the cell suspension into new flask {i}",
                  {"source": _r("flask"), "receiver": _r(role), "plan_from": f"{m}.{i}.plan"},
                  (Condition(role, "capped", "==", False),),
-                 (Effect("flask", "volume_ml", "sub", "@poured_ml"), Effect(role, "volume_ml", "add", "@received_ml"),
-                  Effect(role, "contents", "set", "cells"))),
+                 (*_pour_planned("flask", role), Effect(role, "contents", "set", "cells"))),
         ]
     steps.append(Step(f"{m}.3.empty", m, "empty", "Tip the rest of the suspension into new flask 3",
                       {"source": _r("flask"), "receiver": _r("new_flask_3")},
                       (Condition("new_flask_3", "capped", "==", False),),
-                      (Effect("flask", "volume_ml", "sub", "@poured_ml"),
-                       Effect("new_flask_3", "volume_ml", "add", "@received_ml"),
+                      (*_tip_all("flask", "new_flask_3"),
                        Effect("new_flask_3", "contents", "set", "cells"), Effect("flask", "contents", "set", "used"))))
     return _module(m, steps)
 

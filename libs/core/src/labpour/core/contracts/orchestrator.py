@@ -95,7 +95,10 @@ class InventoryItem(BaseModel):
     container: str = Field(description="Catalogue name of the container (labpour.core.containers).")
     location: str
     contents: str = Field(description="What is inside: cells, media, wash, trypsin, waste, empty.")
-    volume_ml: float = Field(ge=0)
+    volume_ml: float = Field(ge=0, description="The volume the orchestrator believes the object holds (mL): what "
+                                               "was entered, minus and plus the pours planned since, sharpened by "
+                                               "each camera estimate.")
+    volume_sd_ml: float = Field(0.0, ge=0, description="Standard deviation of volume_ml (mL).")
     capacity_ml: float | None = Field(description="Usable volume of the container, upright to its fill line (mL); "
                                                   "null when the cell does not say.")
     capped: bool = True
@@ -107,6 +110,8 @@ class InventoryCorrection(BaseModel):
     """Set what a person observed. Only the given fields change; every correction is journalled."""
 
     volume_ml: float | None = Field(None, ge=0)
+    volume_sd_ml: float | None = Field(None, ge=0, description="How well the corrected volume is known (mL); default: "
+                                                               "the orchestrator's entered_volume_sd_fraction of it.")
     location: str | None = Field(None, min_length=1, max_length=100)
     contents: str | None = Field(None, min_length=1, max_length=40)
     capped: bool | None = None
@@ -121,6 +126,8 @@ class InventoryEntry(BaseModel):
     location: str = Field(min_length=1, max_length=100)
     contents: str = Field(min_length=1, max_length=40, description="cells, media, wash, trypsin, waste, empty.")
     volume_ml: float = Field(ge=0)
+    volume_sd_ml: float | None = Field(None, ge=0, description="How well the volume is known (mL); default: the "
+                                                               "orchestrator's entered_volume_sd_fraction of it.")
     capped: bool = True
     note: str | None = Field(None, max_length=2000)
 
