@@ -1,17 +1,19 @@
-"""Pour error of the full autonomous pour in the twin: camera → vision ``/estimate-volume`` →
-planner ``/plan-pour`` → gateway ``pour``, from the media bottle into a T75 flask, ``--runs`` pours
-each at 30 mL and 50 mL targets (the paper: start volumes 100–500 mL, RMSE 21.4 and 26.2 mL on the
-real UR5e). The error is received − target: what the twin says arrived in the flask. The flask is
-emptied into the waste after each pour; the bottle's start volume falls from pour to pour (the twin's
-bottle holds 400 mL after a reset) and the cell is reset when it is below ``--min-start`` + target mL.
-A target the planner refuses (422, e.g. beyond what its simulation pool delivers) is recorded as
-refused with the planner's reason, and the next run starts from the same volume.
+"""Pour error of the autonomous pour in the twin, through the orchestrator's public API only.
 
-``--start-volume true`` plans from the twin's true bottle volume instead of the camera estimate (a LIMS that
-knows the fill volume): the pour error of planner and twin alone, without the vision error.
+Each run is workflow B (change media) with ``--wash-ml`` from the wash bottle and ``--media-ml`` from
+the media bottle: camera → vision ``/estimate-volume`` fused with the inventory's belief → planner
+``/plan-pour`` → gateway pour, as the orchestrator does them. ``--runs`` runs give ``--runs`` pours at each
+target (the paper: start volumes 100–500 mL, RMSE 21.4 and 26.2 mL at 30 and 50 mL on the real UR5e).
+The error is received − target, where received is what the twin says arrived in the flask.
 
-Results: var/bench/orchestrator/pours[-true].jsonl (resumable, ``--fresh`` starts over) and pours[-true].md.
-Usage: ``python -m bench.orchestrator.bench_pour_error [--runs 20] [--targets 30,50] [--start-volume vision|true]
+The bottles start full (the twin's 400 mL) and fall from run to run. Before a run that would start a bottle
+below ``--min-start`` + its target, a person replaces both: the twin is reset with a new seed of its
+per-pour variations and the orchestrator's inventory is synced to it (``POST /inventory/sync``), as a
+person who puts new bottles in enters them. Between replacements the orchestrator knows the bottles only
+from its own record (planned pours) and the camera.
+
+Results: var/bench/orchestrator/pours.jsonl (one row per pour, resumable; ``--fresh`` starts over) and
+pours.md. Usage: ``python -m bench.orchestrator.bench_pour_error [--runs 20] [--wash-ml 30] [--media-ml 50]
 [--fresh]``
 """
 
@@ -21,200 +23,120 @@ import argparse
 import math
 import statistics
 import time
-import uuid
 from typing import Any
 
-from bench.orchestrator.common import OUT, append, load, start
-from labpour.core.clients import ServiceError, SyncClient
-from labpour.core.clients import gateway as gw
-from labpour.core.clients import planner as pl
-from labpour.core.clients import vision as vision_api
-from labpour.core.contracts.gateway import ExecuteRequest, Execution
-from labpour.core.contracts.planner import PlanPourRequest
-from labpour.core.contracts.vision import CameraIntrinsics, EstimateVolumeRequest
+from bench.orchestrator.common import OUT, Lims, append, load, start
 
-FLASK, BOTTLE, WASTE = "flask_1", "media_bottle", "waste"
-BOTTLE_CONTAINER, FLASK_CONTAINER = "Gibco_500mL", "Cell_Flask_160mL"
-MIN_CONFIDENCE = 0.5  # the orchestrator's default min_volume_confidence
+BOTTLES = {"add-liquid-wash": "wash_bottle", "add-liquid-media": "media_bottle"}
 PAPER_RMSE = {30.0: 21.4, 50.0: 26.2}
 
 
-class Cell:
-    def __init__(self, stack: Any) -> None:
-        self.gateway = SyncClient(stack.config.url("robot-gateway"), timeout_s=60.0)
-        self.vision = SyncClient(stack.config.url("vision"), timeout_s=60.0)
-        self.planner = SyncClient(stack.config.url("pour-planner"), timeout_s=60.0)
+def pours_of(run: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per pour module of a finished (or stopped) change-media run."""
+    steps = {s["id"]: s for s in run.get("steps", [])}
+    rows = []
+    for module, bottle in BOTTLES.items():
+        estimate = (steps.get(f"{module}.estimate") or {}).get("result") or {}
+        plan = (steps.get(f"{module}.plan") or {}).get("result") or {}
+        pour = steps.get(f"{module}.pour") or {}
+        row: dict[str, Any] = {
+            "bottle": bottle, "run_id": run["run_id"], "true_start_ml": estimate.get("twin_true_volume_ml"),
+            "camera_ml": estimate.get("camera_volume_ml"), "camera_sd_ml": estimate.get("camera_sd_ml"),
+            "prior_ml": estimate.get("prior_volume_ml"), "prior_sd_ml": estimate.get("prior_sd_ml"),
+            "fused_ml": estimate.get("volume_ml"), "fused_sd_ml": estimate.get("volume_sd_ml"),
+            "planned_ml": plan.get("planned_received_ml"), "planned_spill_ml": plan.get("planned_spill_ml")}
+        if pour.get("status") == "succeeded":
+            result = pour["result"]
+            row.update(status="poured", target_ml=result["target_ml"], received_ml=result["received_ml"],
+                       poured_ml=result["poured_ml"], spilled_ml=result["spilled_ml"],
+                       error_ml=result["received_ml"] - result["target_ml"])
+        else:
+            row.update(status="not poured", reason=run.get("reason") or run["status"])
+        rows.append(row)
+    return rows
 
-    def close(self) -> None:
-        for client in (self.gateway, self.vision, self.planner):
-            client.close()
 
-    def job(self, job: dict[str, Any]) -> Execution:
-        execution = self.gateway.send(gw.execute(ExecuteRequest.model_validate({"job": job}), uuid.uuid4().hex))
-        while execution.status not in ("succeeded", "failed", "aborted"):
-            time.sleep(0.05)
-            execution = self.gateway.send(gw.execution(execution.id))
-        if execution.status != "succeeded":
-            raise RuntimeError(f"{job['kind']} {execution.status}: {execution.error}")
-        return execution
-
-    def move(self, obj: str, src: str, dst: str) -> None:
-        self.job({"kind": "pick_place", "object": obj, "from_location": src, "to_location": dst})
-
-    def device(self, device: str, operation: str) -> None:
-        self.job({"kind": "device", "device": device, "operation": operation, "args": {}})
-
-    def prepare(self, seed: int) -> None:
-        """Reset with a new seed of the twin's per-pour variations (else every cycle from the full bottle would
-        repeat the same pours); the flask open and empty in the holder, the media bottle open at the decapper."""
-        self.gateway.send(gw.reset(seed))
-        self.device("incubator", "open_door")
-        self.move(FLASK, "incubator_shelf_1", "decapper")
-        self.device("incubator", "close_door")
-        self.device("decapper", "open")
-        self.move(FLASK, "decapper", "flask_holder")
-        self.job({"kind": "empty", "source": FLASK, "receiver": WASTE})
-        self.move(BOTTLE, "heater", "decapper")
-        self.device("decapper", "open")
-
-    def estimate(self) -> tuple[float | None, float, int]:
-        """As the orchestrator's estimate step: a second view when the first is not confident or finds no vessel
-        (then the second is estimated alone). (None, 0, views) when neither view finds the bottle."""
-        images: list[str] = []
-        intrinsics = None
-        estimate = None
-        for number in (1, 2):
-            view = self.gateway.send(gw.camera_view(BOTTLE, view=number))
-            images.append(vision_api.encode_image(view.png))
-            intrinsics = view.intrinsics or intrinsics
-            try:
-                estimate = self.vision.send(vision_api.estimate_volume(EstimateVolumeRequest(
-                    images_base64=images, vessel=BOTTLE_CONTAINER,
-                    intrinsics=CameraIntrinsics(**intrinsics) if intrinsics else None)))
-            except ServiceError as exc:
-                if exc.status != 422:
-                    raise
-                images.pop()  # no vessel found in this view
-                continue
-            if estimate.vessel_found and estimate.vessel_confidence >= MIN_CONFIDENCE:
-                break
-        if estimate is None:
-            return None, 0.0, 2
-        return estimate.volume_ml, estimate.vessel_confidence, len(images)
-
-    def pour(self, target_ml: float, plan_from: str = "vision") -> dict[str, Any]:
-        true_start = self.bottle_ml()
-        estimated, confidence, views = self.estimate()
-        row: dict[str, Any] = {"target_ml": target_ml, "true_start_ml": true_start, "estimated_start_ml": estimated,
-                               "confidence": confidence, "views": views, "planned_from": plan_from}
-        if estimated is None and plan_from != "true":
-            # the orchestrator would hand this pour to the operator (waitingForOperator)
-            return {**row, "status": "refused", "reason": "no vessel found in either camera view"}
-        try:
-            plan = self.planner.send(pl.plan_pour(PlanPourRequest(
-                container=BOTTLE_CONTAINER, receiver=FLASK_CONTAINER,
-                start_volume_ml=true_start if plan_from == "true" else estimated, target_volume_ml=target_ml)))
-        except ServiceError as exc:
-            if exc.status is None or exc.status >= 500:
-                raise
-            return {**row, "status": "refused", "reason": f"{exc.status} {exc.problem.get('detail', exc)}"}
-        execution = self.job({"kind": "pour", "plan": plan.model_dump(mode="json"), "source": BOTTLE,
-                              "receiver": FLASK})
-        result = execution.result or {}
-        received = result["receiver_after_ml"] - result["receiver_before_ml"]
-        poured = result["source_before_ml"] - result["source_after_ml"]
-        self.job({"kind": "empty", "source": FLASK, "receiver": WASTE})
-        return {**row, "status": "poured", "planned_ml": plan.predicted_received_ml, "received_ml": received,
-                "poured_ml": poured, "spilled_ml": poured - received, "error_ml": received - target_ml,
-                "simulated_s": execution.simulated_s}
-
-    def bottle_ml(self) -> float:
-        return float(self.gateway.send(gw.state())["objects"][BOTTLE]["liquid_ml"])
+def _rmse(values: list[float]) -> float:
+    return math.sqrt(statistics.mean(v * v for v in values)) if values else math.nan
 
 
 def _f(value: float | None, spec: str = ".1f") -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else format(value, spec)
 
 
-def summary(rows: list[dict[str, Any]], targets: list[float]) -> str:
-    lines = ["| target mL | runs | poured | refused | true start mL | RMSE (received − target) mL | mean error mL | "
-             "MAPE % | max abs error mL | mean received mL | mean spilled mL | estimate RMSE mL | "
-             "paper RMSE (real UR5e) mL |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    refusals: list[str] = []
-    for target in targets:
+def summary(rows: list[dict[str, Any]]) -> str:
+    lines = ["| target mL | pours | not poured | true start mL | RMSE (received − target) mL | mean error mL | "
+             "max abs error mL | mean spilled mL | camera start RMSE mL | fused start RMSE mL | "
+             "fused start within 2 sd | paper RMSE (real UR5e) mL |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    stopped: list[str] = []
+    for target in sorted({r["target_ml"] for r in rows}):
         mine = [r for r in rows if r["target_ml"] == target]
-        if not mine:
-            continue
-        poured = [r for r in mine if r.get("status", "poured") == "poured"]
-        refused = [r for r in mine if r.get("status") == "refused"]
-        starts = [r["true_start_ml"] for r in mine]
-        seen = [r for r in mine if r["estimated_start_ml"] is not None]
-        est = math.sqrt(statistics.mean((r["estimated_start_ml"] - r["true_start_ml"]) ** 2 for r in seen)) \
-            if seen else math.nan
+        poured = [r for r in mine if r["status"] == "poured"]
+        seen = [r for r in mine if r.get("fused_ml") is not None and r.get("true_start_ml") is not None]
         errors = [r["error_ml"] for r in poured]
-        rmse = math.sqrt(statistics.mean(e * e for e in errors)) if errors else None
+        starts = [r["true_start_ml"] for r in seen]
+        inside = sum(abs(r["fused_ml"] - r["true_start_ml"]) <= 2 * r["fused_sd_ml"] for r in seen)
+        start_range = f"{min(starts):.0f}–{max(starts):.0f}" if starts else "–"
         lines.append(
-            f"| {target:g} | {len(mine)} | {len(poured)} | {len(refused)} | {min(starts):.0f}–{max(starts):.0f} | "
-            f"{_f(rmse, '.2f')} | {_f(statistics.mean(errors) if errors else None, '+.2f')} | "
-            f"{_f(100 * statistics.mean(abs(e) / target for e in errors) if errors else None)} | "
-            f"{_f(max(abs(e) for e in errors) if errors else None, '.2f')} | "
-            f"{_f(statistics.mean(r['received_ml'] for r in poured) if poured else None)} | "
-            f"{_f(statistics.mean(r['spilled_ml'] for r in poured) if poured else None)} | {est:.1f} | "
+            f"| {target:g} | {len(poured)} | {len(mine) - len(poured)} | {start_range} | {_f(_rmse(errors), '.2f')} | "
+            f"{_f(statistics.mean(errors) if errors else None, '+.2f')} | "
+            f"{_f(max(map(abs, errors)) if errors else None, '.2f')} | "
+            f"{_f(statistics.mean(r['spilled_ml'] for r in poured) if poured else None)} | "
+            f"{_f(_rmse([r['camera_ml'] - r['true_start_ml'] for r in seen]))} | "
+            f"{_f(_rmse([r['fused_ml'] - r['true_start_ml'] for r in seen]))} | {inside} of {len(seen)} | "
             f"{_f(PAPER_RMSE.get(target))} |")
-        for reason in sorted({r["reason"] for r in refused}):
-            count = sum(r["reason"] == reason for r in refused)
-            refusals.append(f"- {target:g} mL, {count}×: {reason}")
-    if refusals:
-        lines += ["", "Refused by the planner:", *refusals]
+        for reason in sorted({r["reason"] for r in mine if r["status"] != "poured"}):
+            count = sum(r.get("reason") == reason for r in mine)
+            stopped.append(f"- {target:g} mL, {count}×: {reason}")
+    if stopped:
+        lines += ["", "Runs that stopped before this pour (the run's reason):", *stopped]
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=20)
-    parser.add_argument("--targets", default="30,50")
+    parser.add_argument("--wash-ml", type=float, default=30.0)
+    parser.add_argument("--media-ml", type=float, default=50.0)
     parser.add_argument("--min-start", type=float, default=100.0)
-    parser.add_argument("--start-volume", choices=["vision", "true"], default="vision",
-                        help="plan from the camera estimate (the workflow) or the twin's true volume")
     parser.add_argument("--fresh", action="store_true")
     args = parser.parse_args()
-    suffix = "" if args.start_volume == "vision" else "-true"
-    results = OUT / f"pours{suffix}.jsonl"
+    results = OUT / "pours.jsonl"
     if args.fresh:
         results.unlink(missing_ok=True)
-    targets = [float(t) for t in args.targets.split(",")]
-    done = load(results)
-    todo = [(t, i) for t in targets for i in range(args.runs)
-            if not any(r["target_ml"] == t and r["i"] == i for r in done)]
+    parameters = {"wash_ml": args.wash_ml, "media_ml": args.media_ml}
+    done = {r["i"] for r in load(results)}
+    todo = [i for i in range(args.runs) if i not in done]
     if todo:
         stack = start("pours")
-        cell = Cell(stack)
+        lims = Lims(stack)
+        need = {"wash_bottle": args.min_start + args.wash_ml, "media_bottle": args.min_start + args.media_ml}
         try:
-            prepared_for = None
-            cycles = 0
-            for n, (target, i) in enumerate(todo, 1):
-                if prepared_for != target or cell.bottle_ml() < args.min_start + target:
-                    cell.prepare(seed=1000 * int(target) + cycles)
-                    cycles += 1
-                    prepared_for = target
+            replaced = 0
+            lims.reset({"seed": 1000 + replaced})  # a resumed benchmark starts with new bottles too
+            for n, i in enumerate(todo, 1):
+                objects = lims.gateway.get("/state").json()["objects"]
+                if any(objects[b]["liquid_ml"] < low for b, low in need.items()):
+                    replaced += 1
+                    lims.reset({"seed": 1000 + replaced})
                 started = time.monotonic()
-                row = {"i": i, **cell.pour(target, args.start_volume)}
-                row["wall_s"] = round(time.monotonic() - started, 3)
-                append(results, row)
-                head = (f"[{n}/{len(todo)}] target {target:g} mL from {row['true_start_ml']:.0f} mL "
-                        f"(estimated {row['estimated_start_ml'] or math.nan:.0f}): ")
-                if row["status"] == "refused":
-                    print(head + f"refused: {row['reason']}", flush=True)
-                else:
-                    print(head + f"planned {row['planned_ml']:.1f}, received {row['received_ml']:.1f} mL, "
-                          f"spilled {row['spilled_ml']:.1f} mL, error {row['error_ml']:+.1f} mL", flush=True)
+                run = lims.run("change-media", parameters)
+                for row in pours_of(run):
+                    row["target_ml"] = row.get("target_ml", parameters["wash_ml" if row["bottle"] == "wash_bottle"
+                                                                      else "media_ml"])
+                    append(results, {"i": i, "wall_s": round(time.monotonic() - started, 3), **row})
+                    head = f"[{n}/{len(todo)}] {row['bottle']} {row['target_ml']:g} mL from {_f(row['true_start_ml'])} mL"
+                    if row["status"] == "poured":
+                        print(f"{head} (camera {_f(row['camera_ml'])}, believed {_f(row['prior_ml'])}, fused "
+                              f"{_f(row['fused_ml'])} ± {_f(row['fused_sd_ml'])}): planned {row['planned_ml']:.1f}, "
+                              f"received {row['received_ml']:.1f}, error {row['error_ml']:+.1f} mL", flush=True)
+                    else:
+                        print(f"{head}: not poured: {row['reason']}", flush=True)
         finally:
-            cell.close()
             stack.down()
-    table = summary(load(results), targets)
-    title = ("camera → vision → planner → pour" if args.start_volume == "vision"
-             else "true start volume → planner → pour; the camera estimate is recorded, not used")
-    (OUT / f"pours{suffix}.md").write_text(f"# Pour error in the twin ({title})\n\n" + table + "\n")
+    table = summary(load(results))
+    (OUT / "pours.md").write_text("# Pour error in the twin (workflow B through the orchestrator: camera and "
+                                  "inventory → planner → pour)\n\n" + table + "\n")
     print(table)
 
 
