@@ -80,3 +80,10 @@ def test_generator_cli_writes_lablv_folders_resumes_and_keeps_a_fixed_split(tmp_
     assert len(split["test"]) == 12 and len(split["train"]) == 1
     again = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1])
     assert again["rendered_this_run"] == 0 and again["done"] == 13
+    # While a generator still runs there is no split.json: training must still never see a test sample.
+    (tmp_path / "split.json").unlink()
+    from labpour.vision.training.data import gather_items
+
+    train = {folder.name for _, folder in gather_items(lablv_roots=[tmp_path], split="train")}
+    test = {folder.name for _, folder in gather_items(lablv_roots=[tmp_path], split="test")}
+    assert (sorted(train), sorted(test)) == (sorted(split["train"]), sorted(split["test"]))

@@ -23,8 +23,10 @@ class GatewaySettings(ServiceSettings):
     rtde_port: int = Field(30004, ge=0, le=65535, description="UR RTDE port.")
     speed_factor: str = Field("1", description="Twin speed: a factor of real time (e.g. 1, 10) or 'max'.")
     seed: int = Field(0, description="Seed of the twin's randomisation (pour model parameters, camera scenes).")
-    camera_method: str = Field("raster", description="Renderer method for GET /camera: 'pbr' (Mitsuba) or 'raster'.")
-    camera_spp: int = Field(16, ge=1, le=1024, description="Samples per pixel for the 'pbr' camera method.")
+    # The vision models are trained on 'pbr' renders at 8 spp: the camera shows them the same kind of image
+    # (at 640×480 it costs about as much as 'raster').
+    camera_method: str = Field("pbr", description="Renderer method for GET /camera: 'pbr' (Mitsuba) or 'raster'.")
+    camera_spp: int = Field(8, ge=1, le=1024, description="Samples per pixel for the 'pbr' camera method.")
     backend: str = Field("twin", description="'twin' (the PyBullet UR5e twin) or 'ur' (a UR controller at ur_host).")
     ur_host: str = Field("127.0.0.1", description="Host of the UR controller for backend 'ur'.")
     ur_dashboard_port: int = Field(29999, ge=1, le=65535, description="Dashboard port of the UR controller (backend 'ur').")

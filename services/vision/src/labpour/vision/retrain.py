@@ -77,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-generate", action="store_true")
     parser.add_argument("--sde-epochs", type=int, default=8)
     parser.add_argument("--sde-minutes", type=float, default=None)
+    parser.add_argument("--sde-init", type=Path, default=None,
+                        help="start the SDE from these weights (e.g. the shipped sde.onnx) instead of random ones")
     parser.add_argument("--lve-epochs", type=int, default=30)
     parser.add_argument("--lve-minutes", type=float, default=None)
     parser.add_argument("--lve-variants", default=",".join(VARIANTS))
@@ -90,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     sde_dir = args.runs / "sde"
     if args.force or not (sde_dir / "sde.pt").is_file():
         extra = ["--max-minutes", str(args.sde_minutes)] if args.sde_minutes else []
+        if args.sde_init:
+            extra += ["--init", str(args.sde_init)]
         train_cli.main(["sde", "--data", str(args.data), "--out", str(sde_dir), "--epochs", str(args.sde_epochs),
                         *extra, *t])
     from labpour.vision.models import SDE

@@ -32,7 +32,7 @@ from torch.utils.data import DataLoader, Subset
 from labpour.vision.data import lablv
 from labpour.vision.models import LVE, LVE_INPUT_HW, SDE, lve_inputs, scale_invariant_log_loss
 from labpour.vision.training import metrics as M
-from labpour.vision.training.data import TRAIN_SIZE, SampleTensors, gather_items, split_names
+from labpour.vision.training.data import TRAIN_SIZE, SampleTensors, gather_items, meta_split, split_names
 
 FOREGROUND_WEIGHT = 5.0
 
@@ -123,6 +123,17 @@ def evaluate_sde(model: SDE, dataset, batch_size: int = 8) -> dict[str, float]:
     return meter.result()
 
 
+def initialise(model: torch.nn.Module, path: Path) -> None:
+    """Weights to start from: a state dict (``.pt``) or a shipped ONNX file (the models served today).
+    A checkpoint of the run itself, when there is one, still takes precedence (resume)."""
+    if path.suffix == ".onnx":
+        from labpour.vision.export import load_torch_state
+
+        load_torch_state(path, model)
+    else:
+        model.load_state_dict(torch.load(path, weights_only=True))
+
+
 def train_sde(args: argparse.Namespace) -> dict:
     _threads(args.threads)
     out = Path(args.out)
@@ -141,6 +152,10 @@ def train_sde(args: argparse.Namespace) -> dict:
         step = len(test_set) / args.eval_limit
         test_set = Subset(test_set, [int(i * step) for i in range(args.eval_limit)])
     model = SDE(args.backbone)
+    initialisation = "random (no pretrained weights available offline)"
+    if args.init:
+        initialise(model, Path(args.init))
+        initialisation = f"continued from {args.init}"
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     steps_per_epoch = math.ceil(len(train_set) / args.batch_size)
 
@@ -219,7 +234,7 @@ def train_sde(args: argparse.Namespace) -> dict:
                "data": [str(p) for p in args.data],
                "transproteus": [str(p) for p in args.transproteus], "labpics": [str(p) for p in args.labpics],
                "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads",
-               "initialisation": "random (no pretrained weights available offline)"}
+               "initialisation": initialisation}
     _save_json(out / "metrics.json", summary)
     if state["history"]:
         M.save_curves(state["history"], out / "sde_curves.png",
@@ -278,7 +293,9 @@ def process(args: argparse.Namespace) -> dict:
 
 def _lve_arrays(root: Path, split: str, source: str, variant: str) -> dict[str, np.ndarray | list[str]]:
     names = split_names(root, split)
-    folders = [f for f in lablv.sample_folders(root) if names is None or f.name in set(names)]
+    listed = set(names) if names is not None else None
+    folders = [f for f in lablv.sample_folders(root)
+               if (f.name in listed if listed is not None else meta_split(f) in (None, split))]
     maps, volumes, vessel_volumes, vessels = [], [], [], []
     for folder in folders:
         sample = lablv.read_sample(folder, processed=(source == "processed"))
@@ -319,6 +336,10 @@ def train_lve(args: argparse.Namespace) -> dict:
     if n == 0:
         raise SystemExit("no training samples with maps (run `process` first, or use --source gt)")
     model = LVE(args.variant)
+    initialisation = "random"
+    if args.init:
+        initialise(model, Path(args.init))
+        initialisation = f"continued from {args.init}"
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
     ckpt_path = out / "checkpoint.pt"
     state = _resume(ckpt_path, model, optimizer, {"epoch": 0, "history": [], "train_seconds": 0.0}, args.restart)
@@ -382,7 +403,7 @@ def train_lve(args: argparse.Namespace) -> dict:
                "test_metrics": overall, "per_container": by_container, "seed": args.seed, "lr": args.lr,
                "batch_size": args.batch_size, "data": [str(p) for p in args.data],
                "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads",
-               "initialisation": "random"}
+               "initialisation": initialisation}
     _save_json(out / "metrics.json", summary)
     write_model_card(out / "MODEL_CARD.md", summary)
     return summary
@@ -421,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--crop", default="192x256", help="random training crop HxW ('' for whole images)")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    p.add_argument("--init", type=Path, default=None, help="start from these weights (.pt or a shipped .onnx)")
     p = sub.add_parser("process", parents=[common])
     p.add_argument("--sde", type=Path, required=True)
     p.add_argument("--overwrite", action="store_true")
@@ -432,6 +454,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--max-minutes", type=float, default=None)
     p.add_argument("--restart", action="store_true")
+    p.add_argument("--init", type=Path, default=None, help="start from these weights (.pt or a shipped .onnx)")
     args = parser.parse_args(argv)
     if not args.data:
         parser.error("--data is required")

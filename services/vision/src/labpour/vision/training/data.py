@@ -117,6 +117,12 @@ def sample_to_tensors(sample: Sample, size: tuple[int, int],
     }
 
 
+def meta_split(folder: Path) -> str | None:
+    """The split our generator recorded in a sample's ``meta.json`` (None for other LabLiquidVolume data)."""
+    meta = Path(folder) / "meta.json"
+    return json.loads(meta.read_text()).get("split") if meta.is_file() else None
+
+
 def gather_items(*, lablv_roots: list[Path] = (), transproteus_roots: list[Path] = (),
                  labpics_roots: list[Path] = (), split: str | None = None) -> list[tuple[str, object]]:
     """Items of every given dataset; LabLiquidVolume roots with a ``split.json`` are filtered by ``split``."""
@@ -125,6 +131,8 @@ def gather_items(*, lablv_roots: list[Path] = (), transproteus_roots: list[Path]
         listed = split_names(root, split) if split else None
         names = set(listed) if listed is not None else None
         for folder in lablv.sample_folders(root):
+            if names is None and split and meta_split(folder) not in (None, split):
+                continue  # no split.json yet (a generator still running): each sample's own record decides
             if names is None or folder.name in names:
                 items.append(("lablv", folder))
     for root in transproteus_roots:
