@@ -6,11 +6,11 @@ the media bottle: camera → vision ``/estimate-volume`` fused with the inventor
 target (the paper: start volumes 100–500 mL, RMSE 21.4 and 26.2 mL at 30 and 50 mL on the real UR5e).
 The error is received − target, where received is what the twin says arrived in the flask.
 
-The bottles start full (the twin's 400 mL) and fall from run to run. Before a run that would start a bottle
-below ``--min-start`` + its target, a person replaces both: the twin is reset with a new seed of its
-per-pour variations and the orchestrator's inventory is synced to it (``POST /inventory/sync``), as a
-person who puts new bottles in enters them. Between replacements the orchestrator knows the bottles only
-from its own record (planned pours) and the camera.
+The bottles start full (``--full-ml``, 500 mL) and fall from run to run. Before a run that would start a
+bottle below ``--min-start`` + its target, a person replaces both: the twin is reset with new bottles and a
+new seed of its per-pour variations, and the orchestrator's inventory is synced to it
+(``POST /inventory/sync``), as a person who puts new bottles in enters them. Between replacements the
+orchestrator knows the bottles only from its own record (planned pours) and the camera.
 
 Results: var/bench/orchestrator/pours.jsonl (one row per pour, resumable; ``--fresh`` starts over) and
 pours.md. Usage: ``python -m bench.orchestrator.bench_pour_error [--runs 20] [--wash-ml 30] [--media-ml 50]
@@ -99,6 +99,7 @@ def main() -> None:
     parser.add_argument("--wash-ml", type=float, default=30.0)
     parser.add_argument("--media-ml", type=float, default=50.0)
     parser.add_argument("--min-start", type=float, default=100.0)
+    parser.add_argument("--full-ml", type=float, default=500.0, help="volume of a new bottle")
     parser.add_argument("--fresh", action="store_true")
     args = parser.parse_args()
     results = OUT / "pours.jsonl"
@@ -111,14 +112,17 @@ def main() -> None:
         stack = start("pours")
         lims = Lims(stack)
         need = {"wash_bottle": args.min_start + args.wash_ml, "media_bottle": args.min_start + args.media_ml}
+        def new_bottles(replaced: int) -> None:
+            lims.reset({"seed": 1000 + replaced, "liquid_ml": {bottle: args.full_ml for bottle in need}})
+
         try:
             replaced = 0
-            lims.reset({"seed": 1000 + replaced})  # a resumed benchmark starts with new bottles too
+            new_bottles(replaced)  # a resumed benchmark starts with new bottles too
             for n, i in enumerate(todo, 1):
                 objects = lims.gateway.get("/state").json()["objects"]
                 if any(objects[b]["liquid_ml"] < low for b, low in need.items()):
                     replaced += 1
-                    lims.reset({"seed": 1000 + replaced})
+                    new_bottles(replaced)
                 started = time.monotonic()
                 run = lims.run("change-media", parameters)
                 for row in pours_of(run):

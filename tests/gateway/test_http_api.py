@@ -244,6 +244,19 @@ def test_the_same_seed_gives_the_same_pour_after_a_reset(client: TestClient) -> 
     assert bad.status_code == 422 and "seed" in bad.text
 
 
+def test_reset_can_start_containers_at_other_volumes(client: TestClient) -> None:
+    reply = client.post("/reset", json={"liquid_ml": {"media_bottle": 500.0, "flask_1": 0.0}})
+    assert reply.status_code == 200, reply.text
+    objects = client.get("/state").json()["objects"]
+    assert objects["media_bottle"]["liquid_ml"] == 500.0 and objects["flask_1"]["liquid_ml"] == 0.0
+    for body, field in (({"liquid_ml": {"teapot": 1.0}}, "body.liquid_ml.teapot"),
+                        ({"liquid_ml": {"media_bottle": 5000.0}}, "body.liquid_ml.media_bottle")):
+        bad = client.post("/reset", json=body)
+        assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == field, bad.text
+    assert client.post("/reset").status_code == 200  # and back to the cell file's volumes
+    assert client.get("/state").json()["objects"]["media_bottle"]["liquid_ml"] == 400.0
+
+
 def test_unreachable_pour_plan_is_422_before_any_motion(client: TestClient) -> None:
     plan = pour_plan(client.get("/cell").json())
     for w in plan["trajectory"]["waypoints"][5:]:

@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
 
 from labpour.core.app import create_app as create_service_app
+from labpour.core.containers import get_container
 from labpour.core.contracts.gateway import (
     DeviceJob,
     EmptyJob,
@@ -286,6 +287,9 @@ async def unlock(request: Request) -> dict[str, Any]:
 class ResetRequest(BaseModel):
     seed: int | None = Field(None, ge=0, le=2**31 - 1, description="New seed of the twin's per-pour variations "
                              "(default: keep the current one, so the same pours repeat after a reset).")
+    liquid_ml: dict[str, float] = Field({}, description="Start volumes by object name instead of the cell file's "
+                                        "(a scenario, e.g. a full media bottle); each within its container's "
+                                        "capacity.", examples=[{"media_bottle": 500.0}])
 
 
 @router.post("/reset", summary="Back to the cell's start conditions")
@@ -294,7 +298,17 @@ async def reset(request: Request, body: ResetRequest | None = None) -> dict[str,
     gw.twin_only("POST /reset")
     if gw.executor.busy:
         raise ProblemError(409, "an execution is running or queued; POST /stop first", field="body")
-    await run_in_threadpool(gw.twin.reset, body.seed if body else None)
+    liquid = body.liquid_ml if body else {}
+    start_objects = {spec["name"]: spec for spec in gw.twin.cell.data["objects"]}
+    for name, volume in liquid.items():
+        if name not in start_objects:
+            raise ProblemError(422, f"no container named {name!r} in the cell; known: {sorted(start_objects)}",
+                               field=f"body.liquid_ml.{name}")
+        capacity = get_container(start_objects[name]["container"]).capacity_ml
+        if not 0.0 <= volume <= capacity:
+            raise ProblemError(422, f"{volume} mL is outside 0–{capacity:.0f} mL, the capacity of {name} "
+                                    f"({start_objects[name]['container']})", field=f"body.liquid_ml.{name}")
+    await run_in_threadpool(gw.twin.reset, body.seed if body else None, liquid)
     return {"reset": True, "seed": gw.twin.seed, "state": gw.twin.state()}
 
 

@@ -123,14 +123,17 @@ class Twin:
                        "operations": OPERATIONS["heater"]},
         }
 
-    def reset(self, seed: int | None = None) -> None:
-        """Back to the start conditions; ``seed`` (if given) replaces the seed of the per-pour variations."""
+    def reset(self, seed: int | None = None, liquid_ml: dict[str, float] | None = None) -> None:
+        """Back to the start conditions; ``seed`` (if given) replaces the seed of the per-pour variations,
+        ``liquid_ml`` the start volumes of the named objects."""
         if seed is not None:
             self.seed = seed
         self.runner.stop()
         self.robot.unlock()
         with self.cell.lock:
             self.cell.reset_objects()
+            for name, volume in (liquid_ml or {}).items():
+                self.cell.objects[name].liquid_ml = float(volume)
         self.robot.q = self.home_q.copy()
         self.robot.qd[:] = 0
         self.robot.q_target = self.robot.q.copy()

@@ -103,6 +103,12 @@ def unlock() -> Call[Any]:
     return Call("POST", "/unlock", parse_json)
 
 
-def reset(seed: int | None = None) -> Call[Any]:
-    """Twin only: back to the start conditions; ``seed`` re-seeds the twin's per-pour variations."""
-    return Call("POST", "/reset", parse_json, json=None if seed is None else {"seed": seed})
+def reset(seed: int | None = None, liquid_ml: dict[str, float] | None = None) -> Call[Any]:
+    """Twin only: back to the start conditions; ``seed`` re-seeds the twin's per-pour variations,
+    ``liquid_ml`` replaces start volumes by object name."""
+    body: dict[str, Any] = {}
+    if seed is not None:
+        body["seed"] = seed
+    if liquid_ml:
+        body["liquid_ml"] = liquid_ml
+    return Call("POST", "/reset", parse_json, json=body or None)
