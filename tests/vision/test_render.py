@@ -87,3 +87,14 @@ def test_generator_cli_writes_lablv_folders_resumes_and_keeps_a_fixed_split(tmp_
     train = {folder.name for _, folder in gather_items(lablv_roots=[tmp_path], split="train")}
     test = {folder.name for _, folder in gather_items(lablv_roots=[tmp_path], split="test")}
     assert (sorted(train), sorted(test)) == (sorted(split["train"]), sorted(split["test"]))
+
+
+def test_every_planned_sample_volume_fits_its_container():
+    # Rounding to 0.1 mL once put a 15 mL tube's sample past its cavity and stopped a long run.
+    from labpour.vision.generate import container_names, plan_sample
+
+    names = container_names()
+    for index in range(5451):
+        plan = plan_sample(index, names, 1000)
+        assert 3.0 <= plan["volume_ml"] <= plan["capacity_ml"], plan
+        get_container(plan["vessel"]).fill_height_for_volume(plan["volume_ml"])

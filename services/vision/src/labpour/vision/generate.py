@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import sys
 import time
@@ -55,7 +56,9 @@ def plan_sample(index: int, names: list[str], base_seed: int) -> dict:
     rng = np.random.default_rng([base_seed, index])
     capacity = float(container.capacity_ml)
     volume = float(rng.uniform(MIN_VOLUME_ML, capacity))
-    return {"index": index, "vessel": name, "volume_ml": round(volume, 1), "seed": base_seed + index,
+    # Rounded to 0.1 mL, but never up past the capacity (a tube's capacity is its whole cavity).
+    volume = min(round(volume, 1), math.floor(capacity * 10) / 10)
+    return {"index": index, "vessel": name, "volume_ml": volume, "seed": base_seed + index,
             "vessel_volume_ml": vessel_volume_ml(container), "capacity_ml": capacity,
             "split": "test" if is_test_index(index, len(names)) else "train"}
 
