@@ -23,6 +23,7 @@ def test_an_exactly_known_volume_ignores_the_camera_but_reports_the_disagreement
     fused = fuse(Belief(0.0, 0.0), 25.0, 5.0)
     assert fused.belief == Belief(0.0, 0.0) and fused.camera_weight == 0.0
     assert fused.disagreement_sigma == pytest.approx(5.0)
+    assert fuse(Belief(0.0, 0.0), 0.0, 0.0).disagreement_sigma == 0.0  # two exact, equal readings agree
 
 
 def test_interval_width_gives_the_normal_sd() -> None:

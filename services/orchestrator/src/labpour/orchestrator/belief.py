@@ -42,7 +42,8 @@ def sd_of_interval(low_ml: float, high_ml: float, confidence: float) -> float:
 def fuse(prior: Belief, measured_ml: float, measured_sd_ml: float) -> Fused:
     """Inverse-variance combination of the prior belief and one measurement."""
     spread = math.hypot(prior.sd_ml, measured_sd_ml)
-    disagreement = abs(measured_ml - prior.volume_ml) / spread if spread > 0 else math.inf
+    gap = abs(measured_ml - prior.volume_ml)
+    disagreement = gap / spread if spread > 0 else (0.0 if gap == 0 else math.inf)
     if prior.sd_ml <= 0:  # known exactly: the camera cannot add anything
         return Fused(prior, disagreement, 0.0)
     if measured_sd_ml <= 0:
