@@ -6,7 +6,7 @@ the media bottle: camera → vision ``/estimate-volume`` fused with the inventor
 target (the paper: start volumes 100–500 mL, RMSE 21.4 and 26.2 mL at 30 and 50 mL on the real UR5e).
 The error is received − target, where received is what the twin says arrived in the flask.
 
-The bottles start full (``--full-ml``, 500 mL) and fall from run to run. Before a run that would start a
+The bottles start full (``--full-ml``, 495 mL) and fall from run to run. Before a run that would start a
 bottle below ``--min-start`` + its target, a person replaces both: the twin is reset with new bottles and a
 new seed of its per-pour variations, and the orchestrator's inventory is synced to it
 (``POST /inventory/sync``), as a person who puts new bottles in enters them. Between replacements the
@@ -99,7 +99,8 @@ def main() -> None:
     parser.add_argument("--wash-ml", type=float, default=30.0)
     parser.add_argument("--media-ml", type=float, default=50.0)
     parser.add_argument("--min-start", type=float, default=100.0)
-    parser.add_argument("--full-ml", type=float, default=500.0, help="volume of a new bottle")
+    parser.add_argument("--full-ml", type=float, default=495.0,
+                        help="volume of a new bottle (the planner's pool reaches 499 mL)")
     parser.add_argument("--fresh", action="store_true")
     args = parser.parse_args()
     results = OUT / "pours.jsonl"
@@ -125,6 +126,9 @@ def main() -> None:
                     new_bottles(replaced)
                 started = time.monotonic()
                 run = lims.run("change-media", parameters)
+                if run["status"] != "finishedSuccessfully":  # aborted mid-run: a person clears the cell
+                    replaced += 1
+                    new_bottles(replaced)
                 for row in pours_of(run):
                     row["target_ml"] = row.get("target_ml", parameters["wash_ml" if row["bottle"] == "wash_bottle"
                                                                       else "media_ml"])
