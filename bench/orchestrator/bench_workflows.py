@@ -2,8 +2,8 @@
 completion rate. Resumable: results go line by line to var/bench/orchestrator/workflows.jsonl
 (``--fresh`` starts over); a summary is written to workflows.md next to it.
 
-B and C pour ``--media-ml`` of media (default 30 mL, as the demo: the planner's shipped simulation pool
-does not deliver the workflows' own 60 mL from the media bottle and refuses it) and ``--wash-ml``.
+B and C pour ``--media-ml`` of media (default 30 mL, to keep runs short; the workflows' own default is 60 mL,
+which the demo pours) and ``--wash-ml``.
 
 Usage: ``python -m bench.orchestrator.bench_workflows [--runs 20] [--workflows a,b,c] [--media-ml 30] [--fresh]``
 The paper on the real UR5e: A 78.3 s (100 %), B 461.4 s (100 %), C 841.2 s (90 %).
