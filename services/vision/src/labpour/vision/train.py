@@ -32,7 +32,7 @@ from torch.utils.data import DataLoader, Subset
 from labpour.vision.data import lablv
 from labpour.vision.models import LVE, LVE_INPUT_HW, SDE, lve_inputs, scale_invariant_log_loss
 from labpour.vision.training import metrics as M
-from labpour.vision.training.data import TRAIN_SIZE, SampleTensors, gather_items, meta_split, split_names
+from labpour.vision.training.data import TRAIN_SIZE, SampleTensors, gather_items, split_folders
 
 FOREGROUND_WEIGHT = 5.0
 
@@ -292,10 +292,7 @@ def process(args: argparse.Namespace) -> dict:
 # --------------------------------------------------------------------------- LVE
 
 def _lve_arrays(root: Path, split: str, source: str, variant: str) -> dict[str, np.ndarray | list[str]]:
-    names = split_names(root, split)
-    listed = set(names) if names is not None else None
-    folders = [f for f in lablv.sample_folders(root)
-               if (f.name in listed if listed is not None else meta_split(f) in (None, split))]
+    folders = split_folders(root, split)
     maps, volumes, vessel_volumes, vessels = [], [], [], []
     for folder in folders:
         sample = lablv.read_sample(folder, processed=(source == "processed"))

@@ -123,18 +123,25 @@ def meta_split(folder: Path) -> str | None:
     return json.loads(meta.read_text()).get("split") if meta.is_file() else None
 
 
+def split_folders(root: Path, split: str | None) -> list[Path]:
+    """LabLiquidVolume sample folders of ``split`` (all when None): as ``split.json`` lists them, or, without one
+    (a generator still running), as each sample's own ``meta.json`` records; other samples count as in every split."""
+    folders = lablv.sample_folders(root)
+    if not split:
+        return folders
+    listed = split_names(root, split)
+    if listed is not None:
+        names = set(listed)
+        return [f for f in folders if f.name in names]
+    return [f for f in folders if meta_split(f) in (None, split)]
+
+
 def gather_items(*, lablv_roots: list[Path] = (), transproteus_roots: list[Path] = (),
                  labpics_roots: list[Path] = (), split: str | None = None) -> list[tuple[str, object]]:
     """Items of every given dataset; LabLiquidVolume roots with a ``split.json`` are filtered by ``split``."""
     items: list[tuple[str, object]] = []
     for root in lablv_roots:
-        listed = split_names(root, split) if split else None
-        names = set(listed) if listed is not None else None
-        for folder in lablv.sample_folders(root):
-            if names is None and split and meta_split(folder) not in (None, split):
-                continue  # no split.json yet (a generator still running): each sample's own record decides
-            if names is None or folder.name in names:
-                items.append(("lablv", folder))
+        items += [("lablv", folder) for folder in split_folders(root, split)]
     for root in transproteus_roots:
         items += [("transproteus", entry) for entry in transproteus.frame_entries(root)]
     for root in labpics_roots:
