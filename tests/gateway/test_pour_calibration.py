@@ -10,7 +10,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from labpour.core.containers import get_container
-from labpour.gateway.calibrate_pour import load_pool, replay_all, rmse, scene_of, simulated_rim_drop_m
+from labpour.gateway.calibrate_pour import (load_pool, replay_all, rmse, scene_of, simulated_rim_drop_m,
+                                           trend_per_100ml)
 from labpour.gateway.pour import PourParameters, calibration
 
 from .conftest import pour_plan, run
@@ -20,9 +21,12 @@ POOL = Path(__file__).resolve().parents[2] / "services/pour-planner/src/labpour/
 POURERS = ("Cell_Flask_160mL", "Gibco_500mL")
 # Upper bounds on the RMSE (mL) of the calibrated model over all shipped pool rows, poured / received.
 # Measured with `python -m labpour.gateway.calibrate_pour` on the 802-row pool (sha256/16 d46802b2d2b3ddd9), fitted /
-# held-out rows: flask 1.37 / 1.50 and 1.98 / 2.40 mL, bottle 8.28 / 8.20 and 9.69 / 9.19 mL (docs/gateway.md
+# held-out rows: flask 1.25 / 1.28 and 1.76 / 2.11 mL, bottle 6.16 / 6.48 and 6.90 / 6.62 mL (docs/gateway.md
 # "Pour model"); the bounds leave room for the rows a growing pool adds.
-RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (2.2, 3.3), "Gibco_500mL": (9.0, 12.2)}
+RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (1.7, 2.7), "Gibco_500mL": (7.5, 8.5)}
+# Bound on the held-out received error's slope against the start volume (mL per 100 mL of start). Measured:
+# flask −3.0, bottle −2.8; the plain weir (no fill exponent) had −3.7 and −5.1, and its bottle fails this.
+TREND_BOUND_ML_PER_100ML = 4.0
 
 
 @pytest.mark.parametrize("container", POURERS)
@@ -57,6 +61,18 @@ def test_calibrated_model_reproduces_the_pool_and_beats_the_uncalibrated_one(con
     assert rmse(calibrated[:, 1], sim[:, 1]) <= received_bound
     assert rmse(calibrated[:, 0], sim[:, 0]) < 0.5 * rmse(uncalibrated[:, 0], sim[:, 0])
     assert rmse(calibrated[:, 1], sim[:, 1]) < 0.5 * rmse(uncalibrated[:, 1], sim[:, 1])
+
+
+@pytest.mark.parametrize("container", POURERS)
+def test_calibrated_error_hardly_depends_on_how_full_the_container_starts(container: str) -> None:
+    """A model right on average but wrong with the fill (too little from a full bottle, too much from a nearly
+    empty one) biases every pour of a workflow that empties a bottle; the held-out rows bound that slope."""
+    pool = load_pool(POOL)
+    rows = [p for p in pool.pours if p.container == container and p.held_out]
+    start = np.array([p.start_volume_ml for p in rows])
+    received = np.array([p.received_ml for p in rows])
+    twin = replay_all(pool, rows, PourParameters.nominal(container))[:, 1]
+    assert abs(trend_per_100ml(start, twin - received)) <= TREND_BOUND_ML_PER_100ML
 
 
 def test_calibration_file_records_its_pool_and_rows() -> None:

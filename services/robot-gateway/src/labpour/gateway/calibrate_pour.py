@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize, minimize_scalar
+from scipy.optimize import minimize
 
 from labpour.core.containers import get_container, tilt_rotation
 from labpour.core.containers.pour_scene import SIM_CLEARANCE_M, SIM_WALL_FACTOR, receiver_rim_drop_m
@@ -40,10 +40,11 @@ REPLAY_DT_S = 0.002  # the twin's controller step
 REPLAY_AFTER_S = 1.0  # simulated time after the rotation back ends (the liquid has receded from the lip)
 HELD_OUT_EVERY = 4  # rows whose key hashes to 0 mod 4 are held out of the fit
 # Fitted nominal parameters and the physical range each is kept in.
-BOUNDS = {"discharge_coefficient": (0.01, 1.0), "throw_speed_factor": (0.0, 1.5), "stream_spread_m": (0.0005, 0.03),
+BOUNDS = {"discharge_coefficient": (0.01, 1.0), "fill_flow_exponent": (0.0, 1.0), "throw_speed_factor": (0.0, 1.5), "stream_spread_m": (0.0005, 0.03),
           "dribble_spill_fraction": (0.0, 0.5)}
 FITTED = tuple(BOUNDS)
 MAX_EVALUATIONS = 100
+MAX_FLOW_EVALUATIONS = 40
 DEFAULT_OUT = Path("services/robot-gateway/reports/pour_calibration")
 CALIBRATION_FILE = Path(__file__).parent / "data" / "pour_calibration.toml"
 
@@ -156,13 +157,22 @@ def replay_all(pool: Pool, pours: list[PoolPour], params: PourParameters) -> np.
     return out
 
 
+def trend_per_100ml(start_ml: np.ndarray, error_ml: np.ndarray) -> float:
+    """Slope of a residual against the start volume (mL per 100 mL of start): a model whose error
+    depends on how full the container is shows it here even when its RMSE looks fine."""
+    if len(start_ml) < 3 or float(np.ptp(start_ml)) <= 0.0:
+        return float("nan")
+    return float(np.polyfit(start_ml, error_ml, 1)[0] * 100.0)
+
+
 def rmse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2))) if len(a) else float("nan")
 
 
 def fit_container(pool: Pool, container: str, start: PourParameters) -> tuple[PourParameters, dict[str, Any]]:
-    """Least squares over the fitted rows, in two steps: the volume that leaves depends on C_d alone (lip
-    width fixed), so C_d is fitted to it first; then the stream's landing parameters to the received volume."""
+    """Least squares over the fitted rows, in two steps: the volume that leaves depends on the flow law alone
+    (C_d and the fill exponent k; lip width fixed), so those are fitted to it first; then the stream's landing
+    parameters to the received volume."""
     rows = [p for p in pool.pours if p.container == container and not p.held_out]
     truth = np.array([[p.left_ml, p.received_ml] for p in rows])
     evaluations = 0
@@ -172,11 +182,18 @@ def fit_container(pool: Pool, container: str, start: PourParameters) -> tuple[Po
         evaluations += 1
         return float(np.mean((replay_all(pool, rows, params)[:, column] - truth[:, column]) ** 2))
 
+    # C_d (log scale) and k together by a bounded simplex: they trade off strongly (a larger k needs a larger C_d).
+    flow_names = ("discharge_coefficient", "fill_flow_exponent")
+
+    def flowing_at(x: np.ndarray) -> PourParameters:
+        return replace(start, discharge_coefficient=float(math.exp(x[0])), fill_flow_exponent=float(x[1]))
+
     lo, hi = BOUNDS["discharge_coefficient"]
-    flow = minimize_scalar(lambda x: errors(replace(start, discharge_coefficient=math.exp(x)), 0),
-                           bounds=(math.log(lo), math.log(hi)), method="bounded", options={"xatol": 0.005})
-    flowing = replace(start, discharge_coefficient=float(math.exp(flow.x)))
-    landing = [n for n in FITTED if n != "discharge_coefficient"]
+    flow = minimize(lambda x: errors(flowing_at(x), 0), np.array([math.log(0.1), 0.2]), method="Nelder-Mead",
+                    bounds=[(math.log(lo), math.log(hi)), BOUNDS["fill_flow_exponent"]],
+                    options={"xatol": 0.01, "fatol": 0.05, "maxfev": MAX_FLOW_EVALUATIONS})
+    flowing, flow_mse = flowing_at(flow.x), float(flow.fun)
+    landing = [n for n in FITTED if n not in flow_names]
 
     def landed(x: np.ndarray) -> PourParameters:
         return replace(flowing, **{name: float(v) for name, v in zip(landing, x, strict=True)})
@@ -184,7 +201,7 @@ def fit_container(pool: Pool, container: str, start: PourParameters) -> tuple[Po
     res = minimize(lambda x: errors(landed(x), 1), np.array([getattr(start, n) for n in landing]),
                    method="Nelder-Mead", bounds=[BOUNDS[n] for n in landing],
                    options={"xatol": 1e-3, "fatol": 0.05, "maxfev": MAX_EVALUATIONS})
-    return landed(res.x), {"evaluations": evaluations, "mse_poured_ml2": float(flow.fun),
+    return landed(res.x), {"evaluations": evaluations, "mse_poured_ml2": flow_mse,
                            "mse_received_ml2": float(res.fun)}
 
 
@@ -194,8 +211,10 @@ def evaluate(pool: Pool, container: str, params: PourParameters) -> dict[str, An
         rows = [p for p in pool.pours if p.container == container and p.held_out == held]
         sim = np.array([[p.left_ml, p.received_ml] for p in rows]).reshape(-1, 2)
         twin = replay_all(pool, rows, params).reshape(-1, 2)
+        start = np.array([p.start_volume_ml for p in rows])
         out[split] = {"rows": len(rows), "rmse_poured_ml": rmse(twin[:, 0], sim[:, 0]),
                       "rmse_received_ml": rmse(twin[:, 1], sim[:, 1]),
+                      "received_trend_ml_per_100ml": trend_per_100ml(start, twin[:, 1] - sim[:, 1]),
                       "sim": sim.tolist(), "twin": twin.tolist()}
     return out
 
@@ -262,17 +281,18 @@ def report_md(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], pool_dir:
              f"Command: `python -m labpour.gateway.calibrate_pour --pool {pool_dir.as_posix()} --out {path.parent}` "
              f"({seconds:.0f} s).", "",
              ("| container | parameters | rows fitted / held out | RMSE poured, fitted | held out "
-              "| RMSE received, fitted | held out |"),
-             "|---|---|---|---|---|---|---|"]
+              "| RMSE received, fitted | held out | received error trend, held out (mL per 100 mL start) |"),
+             "|---|---|---|---|---|---|---|---|"]
     for container, fit in fits.items():
         for stage in ("before", "after"):
             d = fit[stage]
             p = fit["start"] if stage == "before" else fit["params"]
-            desc = (f"{stage}: C_d {p.discharge_coefficient:.3f}, throw speed {p.throw_speed_factor:.3f}, "
+            desc = (f"{stage}: C_d {p.discharge_coefficient:.3f}, fill exponent {p.fill_flow_exponent:.2f}, throw speed {p.throw_speed_factor:.3f}, "
                     f"σ {p.stream_spread_m * 1000:.1f} mm, wall share {p.dribble_spill_fraction:.3f}")
             lines.append(f"| {container} | {desc} | {d['fitted']['rows']} / {d['held_out']['rows']} | "
                          f"{d['fitted']['rmse_poured_ml']:.2f} | {d['held_out']['rmse_poured_ml']:.2f} | "
-                         f"{d['fitted']['rmse_received_ml']:.2f} | {d['held_out']['rmse_received_ml']:.2f} |")
+                         f"{d['fitted']['rmse_received_ml']:.2f} | {d['held_out']['rmse_received_ml']:.2f} | "
+                         f"{d['held_out']['received_trend_ml_per_100ml']:+.2f} |")
     lines += ["", "Scene of each replay: rim drop below the exit point and landing offset (the planner's rule):", ""]
     for container, fit in fits.items():
         lines.append(f"- {container}: rim {fit['rim_drop_m'] * 1000:.1f} mm below the exit point, "

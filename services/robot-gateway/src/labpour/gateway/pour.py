@@ -6,7 +6,10 @@ Model (per 2 ms controller step):
   whole volume at that tilt (tabulated from the catalogue's ``interior_volume_ml``);
 - it leaves over the lip as a weir: ``Q = C_d · 2/3 · √(2g) · b · h^1.5`` with ``b`` the lip width
   (the opening's diameter times a width factor); ``C_d`` lumps the nappe's contraction and the neck's
-  resistance;
+  resistance; the flow is scaled by the fill ``(V / capacity)^k``: the particle simulations pour faster
+  from a fuller container than the static head explains (the liquid's momentum as a full body tips
+  towards the lip), and a weir with one ``C_d`` poured 25 % too little from a full bottle and 30 % too
+  much from a nearly empty one; ``k`` is fitted with ``C_d`` (lumped, not derived; 0 is the plain weir);
 - at low flow part of it clings to the lip and runs down the outside of the source (``exp(-Q / Q_dribble)``
   of it): a share stays on the wall (lost), the rest drips straight down from the exit point; the rest
   falls as a stream, leaving the crest horizontally at ``k_throw · √(2 g h)`` and landing after the fall
@@ -48,6 +51,7 @@ class PourParameters:
     """Nominal or drawn parameters of one pour (see the module's docstring for their roles)."""
 
     discharge_coefficient: float = 0.62
+    fill_flow_exponent: float = 0.0
     lip_width_factor: float = 1.0
     dribble_flow_ml_s: float = 1.5
     dribble_spill_fraction: float = 0.15
@@ -132,6 +136,7 @@ class PourModel:
         self.params = params
         self.retained, self.excess_at_head, self.exits = container_tables(container)
         self.lip_width_m = 2 * self.container.opening.radius * params.lip_width_factor
+        self.capacity_ml = float(self.container.capacity_ml)
 
     def _lookup(self, table: np.ndarray, tilt: float) -> float:
         """Linear interpolation on the 0.5° grid (scalar; np.interp costs more per call at 500 Hz)."""
@@ -168,6 +173,8 @@ class PourModel:
             return PourStep(0.0, 0.0, 0.0)
         head = self.head_m(excess, tilt)
         q = self.params.discharge_coefficient * (2.0 / 3.0) * math.sqrt(2 * G) * self.lip_width_m * head ** 1.5
+        if self.params.fill_flow_exponent:
+            q *= (max(volume_ml, 0.0) / self.capacity_ml) ** self.params.fill_flow_exponent
         out = min(q * 1e6 * dt, excess)
         flow_ml_s = out / dt
         # Low flow clings to the lip and runs down the outside of the source: some of it stays on the
