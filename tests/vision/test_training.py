@@ -72,3 +72,29 @@ def test_retrain_pipeline_trains_exports_and_serves(tmp_path):
     a, b = onnx_est.estimate(rgb, vessel_volume_ml=300.0), torch_est.estimate(rgb, vessel_volume_ml=300.0)
     assert a.variant == b.variant == "depth_volume"
     assert abs(a.volume_ml - b.volume_ml) < 0.02 * max(1.0, abs(a.volume_ml)) + 0.5
+
+
+def test_depth_metrics_report_the_scale_error_the_scale_invariant_one_forgives():
+    """A depth map right in shape but 20 % too deep: the si-log RMSE is 0, the absolute log RMSE is not."""
+    from labpour.vision.training.metrics import SegmentationDepthMeter
+
+    true = np.full((1, 3, 8, 8), 0.4, np.float32)
+    true[:, :, 2:6, 2:6] = 0.3
+    pred_log = np.log(true * 1.2 + 1e-4)
+    masks = np.ones((1, 3, 8, 8), bool)
+    meter = SegmentationDepthMeter(("vessel", "liquid", "opening"))
+    meter.add(masks, masks, np.ones((1, 3)), np.ones((1, 8, 8)), pred_log, true, np.ones((1, 3)))
+    result = meter.result()
+    assert result["mean_silog_rmse"] < 1e-3
+    assert result["mean_log_rmse"] == pytest.approx(np.log(1.2), abs=1e-3)
+
+
+def test_silog_lambda_sets_how_much_of_a_scale_error_the_depth_loss_forgives():
+    from labpour.vision.models import scale_invariant_log_loss
+
+    target = torch.full((2, 6, 6), 0.35)
+    inside = torch.ones((2, 6, 6), dtype=torch.bool)
+    shifted = torch.log(target + 1e-4) + 0.2  # every depth 22 % too deep
+    assert float(scale_invariant_log_loss(shifted, target, inside, lam=1.0)) == pytest.approx(0.0, abs=1e-6)
+    assert float(scale_invariant_log_loss(shifted, target, inside, lam=0.5)) == pytest.approx(0.5 * 0.04, rel=1e-3)
+    assert float(scale_invariant_log_loss(shifted, target, inside, lam=0.0)) == pytest.approx(0.04, rel=1e-3)

@@ -79,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sde-minutes", type=float, default=None)
     parser.add_argument("--sde-init", type=Path, default=None,
                         help="start the SDE from these weights (e.g. the shipped sde.onnx) instead of random ones")
+    parser.add_argument("--sde-silog-lambda", type=float, default=None,
+                        help="Eigen's λ for the SDE's depth loss (train's default: the paper's 0.5)")
     parser.add_argument("--lve-epochs", type=int, default=30)
     parser.add_argument("--lve-minutes", type=float, default=None)
     parser.add_argument("--lve-variants", default=",".join(VARIANTS))
@@ -94,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
         extra = ["--max-minutes", str(args.sde_minutes)] if args.sde_minutes else []
         if args.sde_init:
             extra += ["--init", str(args.sde_init)]
+        if args.sde_silog_lambda is not None:
+            extra += ["--silog-lambda", str(args.sde_silog_lambda)]
         train_cli.main(["sde", "--data", str(args.data), "--out", str(sde_dir), "--epochs", str(args.sde_epochs),
                         *extra, *t])
     from labpour.vision.models import SDE

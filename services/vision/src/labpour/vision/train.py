@@ -35,6 +35,9 @@ from labpour.vision.training import metrics as M
 from labpour.vision.training.data import TRAIN_SIZE, SampleTensors, gather_items, split_folders
 
 FOREGROUND_WEIGHT = 5.0
+# Eigen's λ: 0.5 (the paper's) forgives half of an image's overall depth-scale error. The LVE needs the
+# absolute depth (volume goes with its cube), so retraining may lower it (``--silog-lambda``).
+SILOG_LAMBDA = 0.5
 
 
 def _save_json(path: Path, data: object) -> None:
@@ -63,7 +66,8 @@ def _threads(n: int) -> None:
 
 # --------------------------------------------------------------------------- SDE
 
-def sde_losses(logits: torch.Tensor, log_depths: torch.Tensor, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def sde_losses(logits: torch.Tensor, log_depths: torch.Tensor, batch: dict[str, torch.Tensor],
+               silog_lambda: float = SILOG_LAMBDA) -> dict[str, torch.Tensor]:
     roi = batch["roi"]
     ce = logits.new_zeros(())
     # Vessels cover a few per cent of the pixels: plain cross-entropy from random weights sits for
@@ -86,7 +90,8 @@ def sde_losses(logits: torch.Tensor, log_depths: torch.Tensor, batch: dict[str, 
         valid = batch["depth_valid"][:, k] > 0
         if valid.any():
             inside = (batch["depths"][valid, k] > 0) & (roi[valid] > 0)
-            depth = depth + scale_invariant_log_loss(log_depths[valid, k], batch["depths"][valid, k], inside)
+            depth = depth + scale_invariant_log_loss(log_depths[valid, k], batch["depths"][valid, k], inside,
+                                                     lam=silog_lambda)
     return {"ce": ce, "depth": 5.0 * depth, "total": ce + 5.0 * depth}
 
 
@@ -190,7 +195,7 @@ def train_sde(args: argparse.Namespace) -> dict:
         last_ckpt = time.perf_counter()
         for batch in bar:
             logits, log_depths = model(batch["rgb"])
-            losses = sde_losses(logits, log_depths, batch)
+            losses = sde_losses(logits, log_depths, batch, args.silog_lambda)
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(epoch * steps_per_epoch + state["batches_done"])
             optimizer.zero_grad(set_to_none=True)
@@ -230,7 +235,7 @@ def train_sde(args: argparse.Namespace) -> dict:
     summary = {"model": "SDE", "backbone": args.backbone, "epochs_done": state["epoch"],
                "train_samples": len(train_set), "test_samples": len(test_items),
                "train_minutes": state["train_seconds"] / 60, "test_metrics": final, "seed": args.seed,
-               "lr": args.lr, "batch_size": args.batch_size, "input_hw": TRAIN_SIZE, "train_crop_hw": crop,
+               "lr": args.lr, "batch_size": args.batch_size, "silog_lambda": args.silog_lambda, "input_hw": TRAIN_SIZE, "train_crop_hw": crop,
                "data": [str(p) for p in args.data],
                "transproteus": [str(p) for p in args.transproteus], "labpics": [str(p) for p in args.labpics],
                "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads",
@@ -311,6 +316,22 @@ def _lve_arrays(root: Path, split: str, source: str, variant: str) -> dict[str, 
             "vessel_volume": np.asarray(vessel_volumes, np.float32), "vessels": vessels}
 
 
+# Floor (mL) of the relative loss's denominator: a 3 mL sample 2 mL off weighs like a 0.8 % error at
+# 500 mL, not a 67 % one, so the tubes' smallest fills do not drown the rest.
+RELATIVE_LOSS_FLOOR_ML = 20.0
+
+
+def lve_loss(pred_ml: torch.Tensor, true_ml: torch.Tensor, kind: str) -> torch.Tensor:
+    """``mse``: the paper's MSE (on volume / 100 mL). ``relative``: the MSE of the error relative to the
+    true volume (floored), which is what MAPE scores; MSE lets a 10 mL error on a 15 mL tube count
+    for nothing beside the large bottles."""
+    if kind == "mse":
+        return F.mse_loss(pred_ml / 100.0, true_ml / 100.0)
+    if kind == "relative":
+        return torch.mean(((pred_ml - true_ml) / (true_ml + RELATIVE_LOSS_FLOOR_ML)) ** 2)
+    raise ValueError(f"unknown LVE loss {kind!r}")
+
+
 @torch.no_grad()
 def predict_lve(model: LVE, maps: np.ndarray, vessel_volume: np.ndarray, batch: int = 64) -> np.ndarray:
     model.eval()
@@ -359,7 +380,7 @@ def train_lve(args: argparse.Namespace) -> dict:
             if len(idx) < 2:
                 continue  # batch norm needs two samples
             pred = model(maps_t[idx], vv_t[idx] if args.variant == "depth_volume" else None)
-            loss = F.mse_loss(pred / 100.0, vol_t[idx] / 100.0)
+            loss = lve_loss(pred, vol_t[idx], args.loss)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -367,7 +388,7 @@ def train_lve(args: argparse.Namespace) -> dict:
             done += len(idx)
             if time.perf_counter() - started > budget_s:
                 break  # the time budget ends the run inside an epoch too
-        record = {"epoch": state["epoch"] + 1, "train_mse_(100mL)^2": total / max(done, 1),
+        record = {"epoch": state["epoch"] + 1, f"train_loss_{args.loss}": total / max(done, 1),
                   "samples_this_epoch": done}
         pred_train = predict_lve(model, train["maps"], train["vessel_volume"])
         record.update({f"train_{k}": v for k, v in M.volume_metrics(train["volume"], pred_train).items()})
@@ -395,7 +416,7 @@ def train_lve(args: argparse.Namespace) -> dict:
     M.save_curves(state["history"], out / "lve_curves.png", ["test_rmse_ml", "train_rmse_ml", "test_mape_pct"],
                   f"LVE {args.variant}")
     _save_json(out / "history.json", state["history"])
-    summary = {"model": f"LVE/{args.variant}", "source": args.source, "epochs_done": state["epoch"],
+    summary = {"model": f"LVE/{args.variant}", "source": args.source, "loss": args.loss, "epochs_done": state["epoch"],
                "train_samples": n, "test_samples": int(len(test["volume"])), "train_minutes": state["train_seconds"] / 60,
                "test_metrics": overall, "per_container": by_container, "seed": args.seed, "lr": args.lr,
                "batch_size": args.batch_size, "data": [str(p) for p in args.data],
@@ -433,6 +454,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--weight-decay", type=float, default=4e-5)
+    p.add_argument("--silog-lambda", type=float, default=SILOG_LAMBDA,
+                   help="Eigen's λ (1: fully scale-invariant, 0: plain log-depth MSE)")
     p.add_argument("--max-minutes", type=float, default=None)
     p.add_argument("--eval-limit", type=int, default=120, help="test samples scored after each epoch")
     p.add_argument("--final-eval", action="store_true", help="score the whole test split at the end")
@@ -446,6 +469,7 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("lve", parents=[common])
     p.add_argument("--variant", choices=["depth", "depth_volume", "masks"], default="depth")
     p.add_argument("--source", choices=["processed", "gt"], default="processed")
+    p.add_argument("--loss", choices=["mse", "relative"], default="mse", help="mse: the paper's; relative: see lve_loss")
     p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-3)

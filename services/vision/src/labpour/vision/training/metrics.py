@@ -1,4 +1,4 @@
-"""Metrics, tables and plots: per-class IoU, scale-invariant log RMSE, volume RMSE/MAPE/R²."""
+"""Metrics, tables and plots: per-class IoU, scale-invariant and absolute log RMSE, volume RMSE/MAPE/R²."""
 
 from __future__ import annotations
 
@@ -10,13 +10,16 @@ import numpy as np
 
 
 class SegmentationDepthMeter:
-    """Accumulates IoU per mask class (over all pixels) and si-log RMSE per depth head (per image)."""
+    """Accumulates IoU per mask class (over all pixels) and, per depth head (per image), the scale-invariant
+    log RMSE and the absolute one. The scale-invariant figure forgives an image's overall scale error; the
+    LVE does not (a 20 % depth scale error is a 70 % volume error), so both are reported."""
 
     def __init__(self, names: tuple[str, ...]) -> None:
         self.names = names
         self.intersection = np.zeros(len(names))
         self.union = np.zeros(len(names))
         self.silog: dict[str, list[float]] = {n: [] for n in names}
+        self.log_rmse: dict[str, list[float]] = {n: [] for n in names}
 
     def add(self, pred_masks: np.ndarray, true_masks: np.ndarray, mask_valid: np.ndarray, roi: np.ndarray,
             pred_depths: np.ndarray, true_depths: np.ndarray, depth_valid: np.ndarray) -> None:
@@ -33,6 +36,7 @@ class SegmentationDepthMeter:
                     if inside.sum() >= 10:
                         d = pred_depths[n, k][inside] - np.log(true_depths[n, k][inside] + 1e-4)
                         self.silog[self.names[k]].append(float(np.sqrt(max(np.mean(d * d) - np.mean(d) ** 2, 0))))
+                        self.log_rmse[self.names[k]].append(float(np.sqrt(np.mean(d * d))))
 
     def result(self) -> dict[str, float]:
         out: dict[str, float] = {}
@@ -43,11 +47,13 @@ class SegmentationDepthMeter:
                 ious.append(out[f"iou_{name}"])
             if self.silog[name]:
                 out[f"silog_rmse_{name}"] = float(np.mean(self.silog[name]))
+                out[f"log_rmse_{name}"] = float(np.mean(self.log_rmse[name]))
         if ious:
             out["mean_iou"] = float(np.mean(ious))
         silogs = [out[k] for k in out if k.startswith("silog_rmse_")]
         if silogs:
             out["mean_silog_rmse"] = float(np.mean(silogs))
+            out["mean_log_rmse"] = float(np.mean([out[k] for k in out if k.startswith("log_rmse_")]))
         return out
 
 
