@@ -98,3 +98,13 @@ def test_silog_lambda_sets_how_much_of_a_scale_error_the_depth_loss_forgives():
     assert float(scale_invariant_log_loss(shifted, target, inside, lam=1.0)) == pytest.approx(0.0, abs=1e-6)
     assert float(scale_invariant_log_loss(shifted, target, inside, lam=0.5)) == pytest.approx(0.5 * 0.04, rel=1e-3)
     assert float(scale_invariant_log_loss(shifted, target, inside, lam=0.0)) == pytest.approx(0.04, rel=1e-3)
+
+
+def test_liquid_height_loss_ignores_a_shared_scale_and_sees_the_heads_disagree():
+    from labpour.vision.models import liquid_height_log_loss
+
+    vessel, liquid = torch.full((1, 6, 6), 0.43), torch.full((1, 6, 6), 0.41)
+    inside = torch.ones((1, 6, 6), dtype=torch.bool)
+    log_v, log_l = torch.log(vessel + 1e-4), torch.log(liquid + 1e-4)
+    assert float(liquid_height_log_loss(log_v + 0.2, log_l + 0.2, vessel, liquid, inside)) == pytest.approx(0, abs=1e-9)
+    assert float(liquid_height_log_loss(log_v, log_l + 0.05, vessel, liquid, inside)) == pytest.approx(0.0025, rel=1e-3)

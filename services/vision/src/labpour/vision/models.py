@@ -119,3 +119,20 @@ def scale_invariant_log_loss(pred_log: torch.Tensor, target: torch.Tensor, mask:
     loss = mean_sq - lam * mean.pow(2)
     valid = count > 0
     return loss[valid].mean() if valid.any() else pred_log.sum() * 0.0
+
+
+def liquid_height_log_loss(pred_log_vessel: torch.Tensor, pred_log_liquid: torch.Tensor, vessel_depth: torch.Tensor,
+                           liquid_depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Squared error of log(liquid depth / empty-vessel depth) inside ``mask`` (per image, averaged).
+
+    What the LVE reads as the liquid's height is the gap between the two depth maps, and the per-head
+    scale-invariant losses leave each head its own scale error, so that gap goes unchecked. This term is
+    invariant to a scale the two heads share and penalises only their disagreement.
+    """
+    target = torch.log(liquid_depth.clamp_min(0) + LOG_DEPTH_EPS) - torch.log(vessel_depth.clamp_min(0) + LOG_DEPTH_EPS)
+    mask = mask.float()
+    count = mask.flatten(1).sum(1)
+    diff = ((pred_log_liquid - pred_log_vessel) - target) * mask
+    per_image = diff.pow(2).flatten(1).sum(1) / count.clamp_min(1)
+    valid = count > 0
+    return per_image[valid].mean() if valid.any() else pred_log_liquid.sum() * 0.0

@@ -30,7 +30,7 @@ from torch.nn import functional as F
 from torch.utils.data import DataLoader, Subset
 
 from labpour.vision.data import lablv
-from labpour.vision.models import LVE, LVE_INPUT_HW, SDE, lve_inputs, scale_invariant_log_loss
+from labpour.vision.models import LVE, LVE_INPUT_HW, SDE, liquid_height_log_loss, lve_inputs, scale_invariant_log_loss
 from labpour.vision.training import metrics as M
 from labpour.vision.training.data import TRAIN_SIZE, SampleTensors, gather_items, split_folders
 
@@ -67,7 +67,7 @@ def _threads(n: int) -> None:
 # --------------------------------------------------------------------------- SDE
 
 def sde_losses(logits: torch.Tensor, log_depths: torch.Tensor, batch: dict[str, torch.Tensor],
-               silog_lambda: float = SILOG_LAMBDA) -> dict[str, torch.Tensor]:
+               silog_lambda: float = SILOG_LAMBDA, liquid_height_weight: float = 0.0) -> dict[str, torch.Tensor]:
     roi = batch["roi"]
     ce = logits.new_zeros(())
     # Vessels cover a few per cent of the pixels: plain cross-entropy from random weights sits for
@@ -92,7 +92,14 @@ def sde_losses(logits: torch.Tensor, log_depths: torch.Tensor, batch: dict[str, 
             inside = (batch["depths"][valid, k] > 0) & (roi[valid] > 0)
             depth = depth + scale_invariant_log_loss(log_depths[valid, k], batch["depths"][valid, k], inside,
                                                      lam=silog_lambda)
-    return {"ce": ce, "depth": 5.0 * depth, "total": ce + 5.0 * depth}
+    height = logits.new_zeros(())
+    both = (batch["depth_valid"][:, 0] > 0) & (batch["depth_valid"][:, 1] > 0)
+    if liquid_height_weight and both.any():
+        vessel, liquid = batch["depths"][both, 0], batch["depths"][both, 1]
+        inside = (vessel > 0) & (liquid > 0) & (roi[both] > 0)
+        height = liquid_height_weight * liquid_height_log_loss(log_depths[both, 0], log_depths[both, 1], vessel, liquid,
+                                                               inside)
+    return {"ce": ce, "depth": 5.0 * (depth + height), "total": ce + 5.0 * (depth + height)}
 
 
 @torch.no_grad()
@@ -195,7 +202,7 @@ def train_sde(args: argparse.Namespace) -> dict:
         last_ckpt = time.perf_counter()
         for batch in bar:
             logits, log_depths = model(batch["rgb"])
-            losses = sde_losses(logits, log_depths, batch, args.silog_lambda)
+            losses = sde_losses(logits, log_depths, batch, args.silog_lambda, args.liquid_height_weight)
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(epoch * steps_per_epoch + state["batches_done"])
             optimizer.zero_grad(set_to_none=True)
@@ -235,7 +242,8 @@ def train_sde(args: argparse.Namespace) -> dict:
     summary = {"model": "SDE", "backbone": args.backbone, "epochs_done": state["epoch"],
                "train_samples": len(train_set), "test_samples": len(test_items),
                "train_minutes": state["train_seconds"] / 60, "test_metrics": final, "seed": args.seed,
-               "lr": args.lr, "batch_size": args.batch_size, "silog_lambda": args.silog_lambda, "input_hw": TRAIN_SIZE, "train_crop_hw": crop,
+               "lr": args.lr, "batch_size": args.batch_size, "silog_lambda": args.silog_lambda,
+               "liquid_height_weight": args.liquid_height_weight, "input_hw": TRAIN_SIZE, "train_crop_hw": crop,
                "data": [str(p) for p in args.data],
                "transproteus": [str(p) for p in args.transproteus], "labpics": [str(p) for p in args.labpics],
                "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads",
@@ -456,6 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weight-decay", type=float, default=4e-5)
     p.add_argument("--silog-lambda", type=float, default=SILOG_LAMBDA,
                    help="Eigen's λ (1: fully scale-invariant, 0: plain log-depth MSE)")
+    p.add_argument("--liquid-height-weight", type=float, default=0.0,
+                   help="weight of the liquid-vs-vessel log-depth gap loss (0: the paper's loss alone)")
     p.add_argument("--max-minutes", type=float, default=None)
     p.add_argument("--eval-limit", type=int, default=120, help="test samples scored after each epoch")
     p.add_argument("--final-eval", action="store_true", help="score the whole test split at the end")

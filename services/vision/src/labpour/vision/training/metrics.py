@@ -20,6 +20,7 @@ class SegmentationDepthMeter:
         self.union = np.zeros(len(names))
         self.silog: dict[str, list[float]] = {n: [] for n in names}
         self.log_rmse: dict[str, list[float]] = {n: [] for n in names}
+        self.gap: list[float] = []  # log(liquid / vessel depth) inside the liquid: what the LVE reads as height
 
     def add(self, pred_masks: np.ndarray, true_masks: np.ndarray, mask_valid: np.ndarray, roi: np.ndarray,
             pred_depths: np.ndarray, true_depths: np.ndarray, depth_valid: np.ndarray) -> None:
@@ -38,6 +39,13 @@ class SegmentationDepthMeter:
                         self.silog[self.names[k]].append(float(np.sqrt(max(np.mean(d * d) - np.mean(d) ** 2, 0))))
                         self.log_rmse[self.names[k]].append(float(np.sqrt(np.mean(d * d))))
 
+            if depth_valid[n, 0] and depth_valid[n, 1]:
+                inside = (true_depths[n, 0] > 0) & (true_depths[n, 1] > 0) & keep
+                if inside.sum() >= 10:
+                    true_gap = np.log(true_depths[n, 1][inside] + 1e-4) - np.log(true_depths[n, 0][inside] + 1e-4)
+                    d = (pred_depths[n, 1][inside] - pred_depths[n, 0][inside]) - true_gap
+                    self.gap.append(float(np.sqrt(np.mean(d * d))))
+
     def result(self) -> dict[str, float]:
         out: dict[str, float] = {}
         ious = []
@@ -51,6 +59,8 @@ class SegmentationDepthMeter:
         if ious:
             out["mean_iou"] = float(np.mean(ious))
         silogs = [out[k] for k in out if k.startswith("silog_rmse_")]
+        if self.gap:
+            out["liquid_vessel_gap_log_rmse"] = float(np.mean(self.gap))
         if silogs:
             out["mean_silog_rmse"] = float(np.mean(silogs))
             out["mean_log_rmse"] = float(np.mean([out[k] for k in out if k.startswith("log_rmse_")]))
