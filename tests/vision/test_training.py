@@ -108,3 +108,15 @@ def test_liquid_height_loss_ignores_a_shared_scale_and_sees_the_heads_disagree()
     log_v, log_l = torch.log(vessel + 1e-4), torch.log(liquid + 1e-4)
     assert float(liquid_height_log_loss(log_v + 0.2, log_l + 0.2, vessel, liquid, inside)) == pytest.approx(0, abs=1e-9)
     assert float(liquid_height_log_loss(log_v, log_l + 0.05, vessel, liquid, inside)) == pytest.approx(0.0025, rel=1e-3)
+
+
+def test_lve_relative_loss_weighs_a_small_container_like_a_large_one():
+    from labpour.vision.train import lve_loss
+
+    true = torch.tensor([10.0, 500.0])
+    # The same 20 % error on a 10 mL tube and a 500 mL bottle: MSE sees only the bottle, the relative loss both.
+    tube, bottle = torch.tensor([12.0, 500.0]), torch.tensor([10.0, 600.0])
+    assert float(lve_loss(bottle, true, "mse")) > 1000 * float(lve_loss(tube, true, "mse"))
+    assert float(lve_loss(bottle, true, "relative")) < 100 * float(lve_loss(tube, true, "relative"))
+    with pytest.raises(ValueError):
+        lve_loss(tube, true, "l1")
