@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import time
 from pathlib import Path
 from typing import Any
@@ -16,8 +17,17 @@ OUT = REPO_ROOT / "var" / "bench" / "orchestrator"
 TERMINAL = {"finishedSuccessfully", "finishedWithError", "cancelled"}
 
 
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)  # so that the caller's ``finally: stack.down()`` runs
+
+
 def start(name: str, speed: str = "max") -> Stack:
+    """The benchmark's own stack on fresh free ports. Services left by a benchmark that was killed
+    (their pid files are still there) are stopped first: they listen on the old run's ports, and
+    "already running" would otherwise leave this run waiting on ports nobody serves."""
     stack = demo_stack(OUT / f"{name}-stack", speed)
+    stack.down()
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     stack.up()
     return stack
 
