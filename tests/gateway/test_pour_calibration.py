@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import fields
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -10,8 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from labpour.core.containers import get_container
-from labpour.gateway.calibrate_pour import (load_pool, replay_all, rmse, scene_of, simulated_rim_drop_m,
-                                           trend_per_100ml)
+from labpour.gateway.calibrate_pour import load_pool, replay_all, rmse, scene_of, simulated_rim_drop_m, trend_per_100ml
 from labpour.gateway.pour import PourParameters, calibration
 
 from .conftest import pour_plan, run
@@ -48,13 +48,21 @@ def test_replayed_scene_is_the_planners_receiver_rule(container: str) -> None:
     assert opening_x - lay.exit_world[0] == pytest.approx(design.landing_offset_m, abs=1e-12)
 
 
+@cache
+def replayed_pool(container: str) -> tuple[list, np.ndarray, np.ndarray]:
+    """The container's pool rows, their simulated [left, received] mL and the calibrated model's replay of
+    them (each replay takes seconds, and two tests read it)."""
+    pool = load_pool(POOL)
+    rows = [p for p in pool.pours if p.container == container]
+    sim = np.array([[p.left_ml, p.received_ml] for p in rows])
+    return rows, sim, replay_all(pool, rows, PourParameters.nominal(container))
+
+
 @pytest.mark.parametrize("container", POURERS)
 def test_calibrated_model_reproduces_the_pool_and_beats_the_uncalibrated_one(container: str) -> None:
     pool = load_pool(POOL)
-    rows = [p for p in pool.pours if p.container == container]
+    rows, sim, calibrated = replayed_pool(container)
     assert rows
-    sim = np.array([[p.left_ml, p.received_ml] for p in rows])
-    calibrated = replay_all(pool, rows, PourParameters.nominal(container))
     uncalibrated = replay_all(pool, rows, PourParameters())
     poured_bound, received_bound = RMSE_BOUNDS_ML[container]
     assert rmse(calibrated[:, 0], sim[:, 0]) <= poured_bound
@@ -67,12 +75,10 @@ def test_calibrated_model_reproduces_the_pool_and_beats_the_uncalibrated_one(con
 def test_calibrated_error_hardly_depends_on_how_full_the_container_starts(container: str) -> None:
     """A model right on average but wrong with the fill (too little from a full bottle, too much from a nearly
     empty one) biases every pour of a workflow that empties a bottle; the held-out rows bound that slope."""
-    pool = load_pool(POOL)
-    rows = [p for p in pool.pours if p.container == container and p.held_out]
-    start = np.array([p.start_volume_ml for p in rows])
-    received = np.array([p.received_ml for p in rows])
-    twin = replay_all(pool, rows, PourParameters.nominal(container))[:, 1]
-    assert abs(trend_per_100ml(start, twin - received)) <= TREND_BOUND_ML_PER_100ML
+    rows, sim, calibrated = replayed_pool(container)
+    held_out = np.array([p.held_out for p in rows])
+    start = np.array([p.start_volume_ml for p in rows])[held_out]
+    assert abs(trend_per_100ml(start, calibrated[held_out, 1] - sim[held_out, 1])) <= TREND_BOUND_ML_PER_100ML
 
 
 def test_calibration_file_records_its_pool_and_rows() -> None:

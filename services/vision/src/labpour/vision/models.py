@@ -107,18 +107,29 @@ def lve_inputs(variant: str, vessel_mask: torch.Tensor, liquid_mask: torch.Tenso
     return torch.stack([vessel_depth * vessel_mask, liquid_depth * liquid_mask], dim=1)
 
 
+def _log_depth(depth: torch.Tensor) -> torch.Tensor:
+    """The depth heads' target: log depth in metres (0 where there is no depth, kept finite)."""
+    return torch.log(depth.clamp_min(0) + LOG_DEPTH_EPS)
+
+
+def _per_image_mean(values: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean of ``values`` inside ``mask`` per image (N), and which images have any pixel inside."""
+    count = mask.flatten(1).sum(1)
+    return (values * mask).flatten(1).sum(1) / count.clamp_min(1), count > 0
+
+
+def _mean_over_images(per_image: torch.Tensor, valid: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return per_image[valid].mean() if valid.any() else like.sum() * 0.0
+
+
 def scale_invariant_log_loss(pred_log: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
                              lam: float = 0.5) -> torch.Tensor:
     """Eigen et al.'s scale-invariant log loss inside ``mask`` (per image, averaged)."""
-    target_log = torch.log(target.clamp_min(0) + LOG_DEPTH_EPS)
     mask = mask.float()
-    count = mask.flatten(1).sum(1)
-    diff = (pred_log - target_log) * mask
-    mean_sq = diff.pow(2).flatten(1).sum(1) / count.clamp_min(1)
-    mean = diff.flatten(1).sum(1) / count.clamp_min(1)
-    loss = mean_sq - lam * mean.pow(2)
-    valid = count > 0
-    return loss[valid].mean() if valid.any() else pred_log.sum() * 0.0
+    diff = pred_log - _log_depth(target)
+    mean_sq, valid = _per_image_mean(diff.pow(2), mask)
+    mean, _ = _per_image_mean(diff, mask)
+    return _mean_over_images(mean_sq - lam * mean.pow(2), valid, pred_log)
 
 
 def liquid_height_log_loss(pred_log_vessel: torch.Tensor, pred_log_liquid: torch.Tensor, vessel_depth: torch.Tensor,
@@ -129,10 +140,6 @@ def liquid_height_log_loss(pred_log_vessel: torch.Tensor, pred_log_liquid: torch
     scale-invariant losses leave each head its own scale error, so that gap goes unchecked. This term is
     invariant to a scale the two heads share and penalises only their disagreement.
     """
-    target = torch.log(liquid_depth.clamp_min(0) + LOG_DEPTH_EPS) - torch.log(vessel_depth.clamp_min(0) + LOG_DEPTH_EPS)
-    mask = mask.float()
-    count = mask.flatten(1).sum(1)
-    diff = ((pred_log_liquid - pred_log_vessel) - target) * mask
-    per_image = diff.pow(2).flatten(1).sum(1) / count.clamp_min(1)
-    valid = count > 0
-    return per_image[valid].mean() if valid.any() else pred_log_liquid.sum() * 0.0
+    target = _log_depth(liquid_depth) - _log_depth(vessel_depth)
+    per_image, valid = _per_image_mean(((pred_log_liquid - pred_log_vessel) - target).pow(2), mask.float())
+    return _mean_over_images(per_image, valid, pred_log_liquid)
