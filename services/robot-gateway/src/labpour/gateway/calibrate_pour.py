@@ -40,8 +40,8 @@ REPLAY_DT_S = 0.002  # the twin's controller step
 REPLAY_AFTER_S = 1.0  # simulated time after the rotation back ends (the liquid has receded from the lip)
 HELD_OUT_EVERY = 4  # rows whose key hashes to 0 mod 4 are held out of the fit
 # Fitted nominal parameters and the physical range each is kept in.
-BOUNDS = {"discharge_coefficient": (0.01, 1.0), "fill_flow_exponent": (0.0, 1.0), "throw_speed_factor": (0.0, 1.5), "stream_spread_m": (0.0005, 0.03),
-          "dribble_spill_fraction": (0.0, 0.5)}
+BOUNDS = {"discharge_coefficient": (0.01, 1.0), "fill_flow_exponent": (0.0, 1.0), "throw_speed_factor": (0.0, 1.5),
+          "stream_spread_m": (0.0005, 0.03), "dribble_spill_fraction": (0.0, 0.5)}
 FITTED = tuple(BOUNDS)
 MAX_EVALUATIONS = 100
 MAX_FLOW_EVALUATIONS = 40
@@ -287,8 +287,9 @@ def report_md(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], pool_dir:
         for stage in ("before", "after"):
             d = fit[stage]
             p = fit["start"] if stage == "before" else fit["params"]
-            desc = (f"{stage}: C_d {p.discharge_coefficient:.3f}, fill exponent {p.fill_flow_exponent:.2f}, throw speed {p.throw_speed_factor:.3f}, "
-                    f"σ {p.stream_spread_m * 1000:.1f} mm, wall share {p.dribble_spill_fraction:.3f}")
+            desc = (f"{stage}: C_d {p.discharge_coefficient:.3f}, fill exponent {p.fill_flow_exponent:.2f}, "
+                    f"throw speed {p.throw_speed_factor:.3f}, σ {p.stream_spread_m * 1000:.1f} mm, "
+                    f"wall share {p.dribble_spill_fraction:.3f}")
             lines.append(f"| {container} | {desc} | {d['fitted']['rows']} / {d['held_out']['rows']} | "
                          f"{d['fitted']['rmse_poured_ml']:.2f} | {d['held_out']['rmse_poured_ml']:.2f} | "
                          f"{d['fitted']['rmse_received_ml']:.2f} | {d['held_out']['rmse_received_ml']:.2f} | "
