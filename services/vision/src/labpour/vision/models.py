@@ -20,6 +20,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from labpour.vision.log_depth import LOG_DEPTH_EPS
+
 BACKBONES = ("mobilenet_v3_large", "resnet50", "resnet101")
 MASK_NAMES = ("vessel", "liquid", "opening")
 DEPTH_NAMES = ("vessel", "liquid", "opening")
@@ -29,7 +31,6 @@ RGB_MEAN = (123.68, 116.779, 103.939)
 RGB_STD = 65.0
 VOLUME_SCALE_ML = 100.0  # LVE regresses volume / 100 mL so the target is of order 1
 VESSEL_VOLUME_SCALE_ML = 1000.0
-LOG_DEPTH_EPS = 1e-4
 
 
 class SDE(nn.Module):

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from labpour.vision.log_depth import LOG_DEPTH_EPS
+
 
 class SegmentationDepthMeter:
     """Accumulates IoU per mask class (over all pixels) and, per depth head (per image), the scale-invariant
@@ -35,14 +37,15 @@ class SegmentationDepthMeter:
                 if depth_valid[n, k]:
                     inside = (true_depths[n, k] > 0) & keep
                     if inside.sum() >= 10:
-                        d = pred_depths[n, k][inside] - np.log(true_depths[n, k][inside] + 1e-4)
+                        d = pred_depths[n, k][inside] - np.log(true_depths[n, k][inside] + LOG_DEPTH_EPS)
                         self.silog[self.names[k]].append(float(np.sqrt(max(np.mean(d * d) - np.mean(d) ** 2, 0))))
                         self.log_rmse[self.names[k]].append(float(np.sqrt(np.mean(d * d))))
 
             if depth_valid[n, 0] and depth_valid[n, 1]:
                 inside = (true_depths[n, 0] > 0) & (true_depths[n, 1] > 0) & keep
                 if inside.sum() >= 10:
-                    true_gap = np.log(true_depths[n, 1][inside] + 1e-4) - np.log(true_depths[n, 0][inside] + 1e-4)
+                    liquid_log, vessel_log = (np.log(true_depths[n, k][inside] + LOG_DEPTH_EPS) for k in (1, 0))
+                    true_gap = liquid_log - vessel_log
                     d = (pred_depths[n, 1][inside] - pred_depths[n, 0][inside]) - true_gap
                     self.gap.append(float(np.sqrt(np.mean(d * d))))
 
