@@ -141,3 +141,28 @@ def test_a_bottle_tilted_past_90_degrees_pours_into_the_flask_not_behind_the_lip
     # The pool's bottle pours near 25° from about 385 mL received 40 mL and spilled 26 mL (thrown backwards,
     # nearly all of it would spill).
     assert ex["poured_ml"] > 10.0 and ex["poured_ml"] > ex["spilled_ml"]
+
+
+def test_rows_replayed_in_processes_match_the_sequential_replay() -> None:
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = load_pool(POOL)
+    rows = [p for p in pool.pours if p.container == "Gibco_500mL"][:12]
+    params = PourParameters.nominal("Gibco_500mL")
+    with ProcessPoolExecutor(2) as executor:
+        parallel = replay_all(pool, rows, params, executor)
+    assert np.array_equal(parallel, replay_all(pool, rows, params))
+
+
+def test_containers_not_refitted_keep_their_calibration_evaluated_on_the_new_pool() -> None:
+    from dataclasses import replace
+
+    from labpour.gateway.calibrate_pour import calibrate
+
+    pool = load_pool(POOL)
+    small = replace(pool, pours=[p for p in pool.pours if p.container == "Cell_Flask_160mL"][:16])
+    fits = calibrate(small, refit=set())
+    fit = fits["Cell_Flask_160mL"]
+    assert fit["fit"]["carried_over"] and fit["params"] == PourParameters.nominal("Cell_Flask_160mL")
+    assert fit["after"]["fitted"]["rows"] + fit["after"]["held_out"]["rows"] == 16
+    assert fit["fitted_rows"] == [p.row for p in small.pours if not p.held_out]

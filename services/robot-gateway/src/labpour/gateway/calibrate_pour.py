@@ -23,6 +23,8 @@ import hashlib
 import json
 import math
 import time
+from concurrent.futures import Executor, ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 from pathlib import Path
@@ -45,6 +47,7 @@ BOUNDS = {"discharge_coefficient": (0.01, 1.0), "fill_flow_exponent": (0.0, 1.0)
 FITTED = tuple(BOUNDS)
 MAX_EVALUATIONS = 100
 MAX_FLOW_EVALUATIONS = 40
+REPLAY_CHUNKS = 8  # interleaved row chunks per replay when processes share it (rows differ in cost)
 DEFAULT_OUT = Path("services/robot-gateway/reports/pour_calibration")
 CALIBRATION_FILE = Path(__file__).parent / "data" / "pour_calibration.toml"
 
@@ -148,12 +151,21 @@ def scene_of(pool: Pool, pour: PoolPour) -> tuple[float, float]:
     return simulated_rim_drop_m(pour.container, pour.receiver, pour.particle_radius_m, max_angle, offset), offset
 
 
-def replay_all(pool: Pool, pours: list[PoolPour], params: PourParameters) -> np.ndarray:
-    """(n, 2) array of replayed [left, received] mL."""
-    out = np.empty((len(pours), 2))
-    for i, p in enumerate(pours):
-        r = replay(p, params, *scene_of(pool, p))
-        out[i] = (r.left_ml, r.received_ml)
+def _replay_chunk(jobs: list[tuple[PoolPour, PourParameters, float, float]]) -> list[tuple[float, float]]:
+    return [(r.left_ml, r.received_ml) for r in (replay(*job) for job in jobs)]
+
+
+def replay_all(pool: Pool, pours: list[PoolPour], params: PourParameters,
+               executor: Executor | None = None) -> np.ndarray:
+    """(n, 2) array of replayed [left, received] mL; with ``executor``, rows are replayed in its processes
+    (each pour is independent; a fit replays the rows a hundred times)."""
+    jobs = [(p, params, *scene_of(pool, p)) for p in pours]
+    if executor is None or len(jobs) < 2:
+        return np.array(_replay_chunk(jobs), dtype=np.float64).reshape(-1, 2)
+    n = min(REPLAY_CHUNKS, len(jobs))
+    out = np.empty((len(jobs), 2))
+    for i, part in enumerate(executor.map(_replay_chunk, [jobs[i::n] for i in range(n)])):
+        out[i::n] = part
     return out
 
 
@@ -169,7 +181,8 @@ def rmse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2))) if len(a) else float("nan")
 
 
-def fit_container(pool: Pool, container: str, start: PourParameters) -> tuple[PourParameters, dict[str, Any]]:
+def fit_container(pool: Pool, container: str, start: PourParameters,
+                  executor: Executor | None = None) -> tuple[PourParameters, dict[str, Any]]:
     """Least squares over the fitted rows, in two steps: the volume that leaves depends on the flow law alone
     (C_d and the fill exponent k; lip width fixed), so those are fitted to it first; then the stream's landing
     parameters to the received volume."""
@@ -180,7 +193,7 @@ def fit_container(pool: Pool, container: str, start: PourParameters) -> tuple[Po
     def errors(params: PourParameters, column: int) -> float:
         nonlocal evaluations
         evaluations += 1
-        return float(np.mean((replay_all(pool, rows, params)[:, column] - truth[:, column]) ** 2))
+        return float(np.mean((replay_all(pool, rows, params, executor)[:, column] - truth[:, column]) ** 2))
 
     # C_d (log scale) and k together by a bounded simplex: they trade off strongly (a larger k needs a larger C_d).
     flow_names = ("discharge_coefficient", "fill_flow_exponent")
@@ -205,12 +218,12 @@ def fit_container(pool: Pool, container: str, start: PourParameters) -> tuple[Po
                            "mse_received_ml2": float(res.fun)}
 
 
-def evaluate(pool: Pool, container: str, params: PourParameters) -> dict[str, Any]:
+def evaluate(pool: Pool, container: str, params: PourParameters, executor: Executor | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for split, held in (("fitted", False), ("held_out", True)):
         rows = [p for p in pool.pours if p.container == container and p.held_out == held]
         sim = np.array([[p.left_ml, p.received_ml] for p in rows]).reshape(-1, 2)
-        twin = replay_all(pool, rows, params).reshape(-1, 2)
+        twin = replay_all(pool, rows, params, executor).reshape(-1, 2)
         start = np.array([p.start_volume_ml for p in rows])
         out[split] = {"rows": len(rows), "rmse_poured_ml": rmse(twin[:, 0], sim[:, 0]),
                       "rmse_received_ml": rmse(twin[:, 1], sim[:, 1]),
@@ -290,6 +303,8 @@ def report_md(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], pool_dir:
             desc = (f"{stage}: C_d {p.discharge_coefficient:.3f}, fill exponent {p.fill_flow_exponent:.2f}, "
                     f"throw speed {p.throw_speed_factor:.3f}, σ {p.stream_spread_m * 1000:.1f} mm, "
                     f"wall share {p.dribble_spill_fraction:.3f}")
+            if stage == "after" and fit["fit"].get("carried_over"):
+                desc += " (carried over from the previous calibration, not refitted)"
             lines.append(f"| {container} | {desc} | {d['fitted']['rows']} / {d['held_out']['rows']} | "
                          f"{d['fitted']['rmse_poured_ml']:.2f} | {d['held_out']['rmse_poured_ml']:.2f} | "
                          f"{d['fitted']['rmse_received_ml']:.2f} | {d['held_out']['rmse_received_ml']:.2f} | "
@@ -302,32 +317,46 @@ def report_md(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], pool_dir:
     path.write_text("\n".join(lines))
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--pool", type=Path, required=True, help="pool folder (pours.csv, manifest.json)")
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="report folder")
-    ap.add_argument("--containers", nargs="*", default=None, help="pouring containers (default: all in the pool)")
-    ap.add_argument("--write-calibration", action="store_true", help=f"write {CALIBRATION_FILE.name}")
-    args = ap.parse_args(argv)
-    t0 = time.time()
-    pool = load_pool(args.pool)
-    containers = args.containers or sorted({p.container for p in pool.pours})
+def calibrate(pool: Pool, refit: set[str], executor: Executor | None = None) -> dict[str, dict[str, Any]]:
+    """Fit the containers in ``refit``; the pool's others keep their current calibrated parameters (their rows did
+    not change; their row numbers may have) and are evaluated again on this pool."""
     fits: dict[str, dict[str, Any]] = {}
-    for container in containers:
+    for container in sorted({p.container for p in pool.pours}):
         start = PourParameters()  # the uncalibrated model
-        params, info = fit_container(pool, container, start)
+        if container in refit:
+            params, info = fit_container(pool, container, start, executor)
+        else:
+            params, info = PourParameters.nominal(container), {"evaluations": 0, "carried_over": True}
         sample = next(p for p in pool.pours if p.container == container)
         drop, offset = scene_of(pool, sample)
         fits[container] = {"start": start, "params": params, "fit": info, "rim_drop_m": drop,
                            "receiver": sample.receiver,
-                           "landing_offset_m": offset, "before": evaluate(pool, container, start),
-                           "after": evaluate(pool, container, params),
+                           "landing_offset_m": offset, "before": evaluate(pool, container, start, executor),
+                           "after": evaluate(pool, container, params, executor),
                            "fitted_rows": [p.row for p in pool.pours if p.container == container and not p.held_out]}
         a = fits[container]["after"]
-        print(f"{container}: {params.as_dict()}; RMSE poured "
+        print(f"{container}{' (carried over)' if container not in refit else ''}: {params.as_dict()}; RMSE poured "
               f"{a['fitted']['rmse_poured_ml']:.2f}/{a['held_out']['rmse_poured_ml']:.2f}, received "
               f"{a['fitted']['rmse_received_ml']:.2f}/{a['held_out']['rmse_received_ml']:.2f} mL (fitted/held out)",
               flush=True)
+    return fits
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--pool", type=Path, required=True, help="pool folder (pours.csv, manifest.json)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="report folder")
+    ap.add_argument("--containers", nargs="*", default=None,
+                    help="pouring containers to fit (default: all in the pool); the pool's others keep their current "
+                         "calibrated parameters, evaluated again on this pool")
+    ap.add_argument("--write-calibration", action="store_true", help=f"write {CALIBRATION_FILE.name}")
+    ap.add_argument("--workers", type=int, default=1, help="processes that replay the pool's rows")
+    args = ap.parse_args(argv)
+    t0 = time.time()
+    pool = load_pool(args.pool)
+    refit = set(args.containers or {p.container for p in pool.pours})
+    with ProcessPoolExecutor(args.workers) if args.workers > 1 else nullcontext() as executor:
+        fits = calibrate(pool, refit, executor)
     args.out.mkdir(parents=True, exist_ok=True)
     scatter_png(args.out / "twin_vs_sph.png", fits)
     report_md(args.out / "README.md", pool, fits, args.pool, time.time() - t0)
