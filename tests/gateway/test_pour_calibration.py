@@ -20,12 +20,13 @@ from .test_http_api import _prepare_pour
 POOL = Path(__file__).resolve().parents[2] / "services/pour-planner/src/labpour/planner/data/pool"
 POURERS = ("Cell_Flask_160mL", "Gibco_500mL")
 # Upper bounds on the RMSE (mL) of the calibrated model over all shipped pool rows, poured / received.
-# Measured with `python -m labpour.gateway.calibrate_pour` on the 802-row pool (sha256/16 d46802b2d2b3ddd9), fitted /
-# held-out rows: flask 1.25 / 1.28 and 1.76 / 2.11 mL, bottle 6.16 / 6.48 and 6.90 / 6.62 mL (docs/gateway.md
-# "Pour model"); the bounds leave room for the rows a growing pool adds.
-RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (1.7, 2.7), "Gibco_500mL": (7.5, 8.5)}
+# Measured with `python -m labpour.gateway.calibrate_pour` on the 913-row pool (sha256/16 f0ed6171b324e194; the
+# bottle's pours seeded at the catalogue's level), fitted / held-out rows: flask 1.25 / 1.28 and 1.76 / 2.11 mL,
+# bottle 10.21 / 11.00 and 10.23 / 10.28 mL (docs/gateway.md "Pour model"); the bounds leave room for the rows a
+# growing pool adds.
+RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (1.7, 2.7), "Gibco_500mL": (11.5, 11.5)}
 # Bound on the held-out received error's slope against the start volume (mL per 100 mL of start). Measured:
-# flask −3.0, bottle −2.8; the plain weir (no fill exponent) had −3.7 and −5.1, and its bottle fails this.
+# flask −3.0, bottle −0.75; on the count-seeded pool the plain weir (no fill exponent) had −3.7 and −5.1.
 TREND_BOUND_ML_PER_100ML = 4.0
 
 
@@ -166,3 +167,26 @@ def test_containers_not_refitted_keep_their_calibration_evaluated_on_the_new_poo
     assert fit["fit"]["carried_over"] and fit["params"] == PourParameters.nominal("Cell_Flask_160mL")
     assert fit["after"]["fitted"]["rows"] + fit["after"]["held_out"]["rows"] == 16
     assert fit["fitted_rows"] == [p.row for p in small.pours if not p.held_out]
+
+
+def test_nothing_flows_below_the_onset_head_and_the_weir_sees_the_rest() -> None:
+    import math
+    from dataclasses import replace
+
+    from labpour.gateway.pour import PourModel
+
+    base = PourParameters.nominal("Gibco_500mL")
+    plain = PourModel("Gibco_500mL", replace(base, onset_head_m=0.0))
+    held = PourModel("Gibco_500mL", replace(base, onset_head_m=0.003))
+    tilt = plain.container.pour_start_tilt_rad + math.radians(10.0)
+    retained = plain.retained_ml(tilt)
+    excesses = np.linspace(0.1, 200.0, 4000)
+    heads = np.array([plain.head_m(e, tilt) for e in excesses])
+    low, high = excesses[np.argmin(abs(heads - 0.001))], excesses[np.argmin(abs(heads - 0.006))]
+
+    def out(model: PourModel, excess: float) -> float:
+        return model.step(retained + excess, tilt, 0.002, np.zeros(3), np.array([1.0, 0, 0]), None, 0.0).out_ml
+
+    assert out(plain, low) > 0.0 and out(held, low) == 0.0  # 1 mm over the lip: held back
+    # 6 mm over the lip: the weir sees 3 mm, (3/6)^1.5 of the plain flow
+    assert out(held, high) == pytest.approx(out(plain, high) * (3 / 6) ** 1.5, rel=0.02)

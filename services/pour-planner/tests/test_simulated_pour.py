@@ -26,10 +26,12 @@ def test_coarse_bottle_pour_conserves_liquid_and_pours(tmp_path):
                           capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
     rec = json.loads(out.read_text())
-    v = rec["particle_volume_ml"]
-    assert v == pytest.approx(0.008**3 * 1e6, rel=1e-4)
-    assert rec["start_volume_ml"] == pytest.approx(rec["particles"] * v)
-    assert abs(rec["start_volume_ml"] - 100.0) <= v
+    # the liquid starts at the catalogue's level: each particle stands for more than the engine's (2r)^3
+    assert rec["seeding"] == "level"
+    assert rec["engine_particle_volume_ml"] == pytest.approx(0.008**3 * 1e6, rel=1e-4)
+    assert rec["particle_volume_ml"] > rec["engine_particle_volume_ml"]
+    assert rec["start_volume_ml"] == pytest.approx(rec["particles"] * rec["particle_volume_ml"])
+    assert rec["start_volume_ml"] == pytest.approx(100.0)
     total = rec["received_ml"] + rec["spilled_ml"] + rec["remaining_ml"]
     assert total == pytest.approx(rec["start_volume_ml"])
     # at 50 degrees the bottle holds nothing (catalogue geometry): a large part of the liquid left it

@@ -77,7 +77,7 @@ class Pool:
             rows = list(csv.DictReader(fh))
         for r in rows:
             for k, v in list(r.items()):
-                if k in ("container", "receiver", "engine", "geometry_hash"):
+                if k in ("container", "receiver", "engine", "geometry_hash", "seeding"):
                     continue
                 if k == "settled":
                     r[k] = v == "True"

@@ -42,11 +42,12 @@ REPLAY_DT_S = 0.002  # the twin's controller step
 REPLAY_AFTER_S = 1.0  # simulated time after the rotation back ends (the liquid has receded from the lip)
 HELD_OUT_EVERY = 4  # rows whose key hashes to 0 mod 4 are held out of the fit
 # Fitted nominal parameters and the physical range each is kept in.
-BOUNDS = {"discharge_coefficient": (0.01, 1.0), "fill_flow_exponent": (0.0, 1.0), "throw_speed_factor": (0.0, 1.5),
+BOUNDS = {"discharge_coefficient": (0.01, 1.0), "fill_flow_exponent": (0.0, 1.0), "onset_head_m": (0.0, 0.01),
+          "throw_speed_factor": (0.0, 1.5),
           "stream_spread_m": (0.0005, 0.03), "dribble_spill_fraction": (0.0, 0.5)}
 FITTED = tuple(BOUNDS)
 MAX_EVALUATIONS = 100
-MAX_FLOW_EVALUATIONS = 40
+MAX_FLOW_EVALUATIONS = 60
 REPLAY_CHUNKS = 8  # interleaved row chunks per replay when processes share it (rows differ in cost)
 DEFAULT_OUT = Path("services/robot-gateway/reports/pour_calibration")
 CALIBRATION_FILE = Path(__file__).parent / "data" / "pour_calibration.toml"
@@ -195,15 +196,18 @@ def fit_container(pool: Pool, container: str, start: PourParameters,
         evaluations += 1
         return float(np.mean((replay_all(pool, rows, params, executor)[:, column] - truth[:, column]) ** 2))
 
-    # C_d (log scale) and k together by a bounded simplex: they trade off strongly (a larger k needs a larger C_d).
-    flow_names = ("discharge_coefficient", "fill_flow_exponent")
+    # C_d (log scale), k and h_0 (mm) together by a bounded simplex: they trade off strongly (a larger k needs a
+    # larger C_d, a larger h_0 too).
+    flow_names = ("discharge_coefficient", "fill_flow_exponent", "onset_head_m")
 
     def flowing_at(x: np.ndarray) -> PourParameters:
-        return replace(start, discharge_coefficient=float(math.exp(x[0])), fill_flow_exponent=float(x[1]))
+        return replace(start, discharge_coefficient=float(math.exp(x[0])), fill_flow_exponent=float(x[1]),
+                       onset_head_m=float(x[2]) * 1e-3)
 
     lo, hi = BOUNDS["discharge_coefficient"]
-    flow = minimize(lambda x: errors(flowing_at(x), 0), np.array([math.log(0.1), 0.2]), method="Nelder-Mead",
-                    bounds=[(math.log(lo), math.log(hi)), BOUNDS["fill_flow_exponent"]],
+    h_lo, h_hi = BOUNDS["onset_head_m"]
+    flow = minimize(lambda x: errors(flowing_at(x), 0), np.array([math.log(0.1), 0.2, 1.0]), method="Nelder-Mead",
+                    bounds=[(math.log(lo), math.log(hi)), BOUNDS["fill_flow_exponent"], (h_lo * 1e3, h_hi * 1e3)],
                     options={"xatol": 0.01, "fatol": 0.05, "maxfev": MAX_FLOW_EVALUATIONS})
     flowing, flow_mse = flowing_at(flow.x), float(flow.fun)
     landing = [n for n in FITTED if n not in flow_names]
@@ -301,6 +305,7 @@ def report_md(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], pool_dir:
             d = fit[stage]
             p = fit["start"] if stage == "before" else fit["params"]
             desc = (f"{stage}: C_d {p.discharge_coefficient:.3f}, fill exponent {p.fill_flow_exponent:.2f}, "
+                    f"onset head {p.onset_head_m * 1000:.1f} mm, "
                     f"throw speed {p.throw_speed_factor:.3f}, σ {p.stream_spread_m * 1000:.1f} mm, "
                     f"wall share {p.dribble_spill_fraction:.3f}")
             if stage == "after" and fit["fit"].get("carried_over"):

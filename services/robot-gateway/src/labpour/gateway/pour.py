@@ -10,6 +10,10 @@ Model (per 2 ms controller step):
   from a fuller container than the static head explains (the liquid's momentum as a full body tips
   towards the lip), and a weir with one ``C_d`` poured 25 % too little from a full bottle and 30 % too
   much from a nearly empty one; ``k`` is fitted with ``C_d`` (lumped, not derived; 0 is the plain weir);
+- nothing flows until the surface stands ``h_0`` above the lip, and the weir sees ``h − h_0``: the particle
+  simulations pour nothing a few degrees past the catalogue's onset (their liquid keeps about a particle's
+  size from the walls and must rise over the lip by as much; a real liquid's meniscus holds it back by a
+  few mm too); ``h_0`` is fitted with ``C_d`` and ``k`` (0: the flow starts at the catalogue's onset);
 - at low flow part of it clings to the lip and runs down the outside of the source (``exp(-Q / Q_dribble)``
   of it): a share stays on the wall (lost), the rest drips straight down from the exit point; the rest
   falls as a stream, leaving the crest horizontally at ``k_throw · √(2 g h)`` and landing after the fall
@@ -52,6 +56,7 @@ class PourParameters:
 
     discharge_coefficient: float = 0.62
     fill_flow_exponent: float = 0.0
+    onset_head_m: float = 0.0
     lip_width_factor: float = 1.0
     dribble_flow_ml_s: float = 1.5
     dribble_spill_fraction: float = 0.15
@@ -171,7 +176,9 @@ class PourModel:
         excess = volume_ml - self.retained_ml(tilt)
         if excess <= 0.0:
             return PourStep(0.0, 0.0, 0.0)
-        head = self.head_m(excess, tilt)
+        head = self.head_m(excess, tilt) - self.params.onset_head_m
+        if head <= 0.0:
+            return PourStep(0.0, 0.0, 0.0)
         q = self.params.discharge_coefficient * (2.0 / 3.0) * math.sqrt(2 * G) * self.lip_width_m * head ** 1.5
         if self.params.fill_flow_exponent:
             q *= (max(volume_ml, 0.0) / self.capacity_ml) ** self.params.fill_flow_exponent

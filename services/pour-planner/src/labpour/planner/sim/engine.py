@@ -30,7 +30,15 @@ from typing import Any
 import numpy as np
 
 from labpour.core.containers import get_container
-from labpour.planner.sim.scene import PourSpec, classify, floor_mesh, initial_particles, layout, simulation_wall_mesh
+from labpour.planner.sim.scene import (
+    InitialLiquid,
+    PourSpec,
+    classify,
+    floor_mesh,
+    initial_particles,
+    layout,
+    simulation_wall_mesh,
+)
 from labpour.planner.trajectory import PourProfile
 
 SAMPLE_EVERY_S = 0.05
@@ -74,7 +82,7 @@ def _map_resolution(verts: np.ndarray, particle_radius: float, cell_radii: float
     return [int(max(8, math.ceil(s / (cell_radii * particle_radius)))) for s in size]
 
 
-def build_scene(spec: PourSpec, workdir: Path) -> tuple[dict[str, Any], Any, np.ndarray]:
+def build_scene(spec: PourSpec, workdir: Path) -> tuple[dict[str, Any], Any, InitialLiquid]:
     lay = layout(spec)
     pourer, receiver = get_container(spec.container), get_container(spec.receiver)
     wall = spec.wall_factor * spec.particle_radius_m
@@ -84,8 +92,8 @@ def build_scene(spec: PourSpec, workdir: Path) -> tuple[dict[str, Any], Any, np.
     _write_obj(workdir / "pourer.obj", pv, pf)
     _write_obj(workdir / "receiver.obj", rv, rf)
     _write_obj(workdir / "floor.obj", fv, ff)
-    particles = initial_particles(spec, lay)
-    _write_pda(workdir / "liquid.pda", particles)
+    liquid = initial_particles(spec, lay)
+    _write_pda(workdir / "liquid.pda", liquid.positions)
     rot0, t0 = lay.pourer_pose(0.0)
     scene = {
         "Configuration": {
@@ -113,7 +121,7 @@ def build_scene(spec: PourSpec, workdir: Path) -> tuple[dict[str, Any], Any, np.
         "FluidModels": [{"particleFile": str(workdir / "liquid.pda"), "translation": [0, 0, 0], "scale": [1, 1, 1],
                          "id": "Fluid"}],
     }
-    return scene, lay, particles
+    return scene, lay, liquid
 
 
 def geometry_hash(scene: dict[str, Any], workdir: Path) -> str:
@@ -134,7 +142,7 @@ def run_pour(spec: PourSpec, workdir: Path, cache_root: Path | None = None) -> t
 
     wall_start = time.time()
     workdir.mkdir(parents=True, exist_ok=True)
-    scene, lay, particles = build_scene(spec, workdir)
+    scene, lay, liquid = build_scene(spec, workdir)
     pv = np.loadtxt(workdir / "pourer.obj", usecols=(1, 2, 3), comments=("f", "#"))
     (workdir / "scene.json").write_text(json.dumps(scene, indent=1), encoding="utf-8")
     out_dir = workdir / "output"
@@ -234,12 +242,13 @@ def run_pour(spec: PourSpec, workdir: Path, cache_root: Path | None = None) -> t
     if "final" not in state:
         raise RuntimeError("simulation ended before the pour was counted")
     (received, remaining, spilled, flying), fm_volume, t_stop, _ = state["final"]
-    ml = fm_volume * 1e6
-    n = len(particles)
+    ml = liquid.volume_per_particle_ml
+    n = len(liquid.positions)
     return {
         "container": spec.container, "receiver": spec.receiver,
         "requested_start_volume_ml": spec.start_volume_ml,
-        "start_volume_ml": n * ml, "particles": n, "particle_volume_ml": ml,
+        "start_volume_ml": n * ml, "particles": n, "particle_volume_ml": ml, "seeding": spec.seeding,
+        "engine_particle_volume_ml": fm_volume * 1e6,
         "angular_speed_deg_s": spec.angular_speed_deg_s, "stop_angle_deg": spec.stop_angle_deg,
         "hold_s": spec.hold_s,
         "received_ml": received * ml, "spilled_ml": (spilled + flying) * ml, "remaining_ml": remaining * ml,

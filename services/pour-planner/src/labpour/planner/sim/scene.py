@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from labpour.core.containers import Container, get_container, tilt_rotation
+from labpour.core.containers import Container, get_container, tilt_rotation, world_up
 from labpour.core.containers._geometry import shell_mesh
 from labpour.core.containers.pour_scene import (
     SIM_CLEARANCE_M,
@@ -29,8 +29,17 @@ from labpour.core.containers.pour_scene import (
 
 FloatArray = NDArray[np.float64]
 # SPlisHSPlasH gives each fluid particle the volume (and mass) of (2r)^3 (it reports it); a lattice at spacing 2r sums
-# to the rest density with its kernel. The simulated liquid volume is the particle count times this volume.
+# to the rest density with its kernel.
 PARTICLE_VOLUME_FACTOR = 1.0
+# How the start volume becomes particles (``PourSpec.seeding``):
+# - "level": the lattice points below the catalogue's liquid surface for the start volume (at the start tilt); each
+#   particle stands for start volume / count. The liquid starts at the real container's level, so its flow begins
+#   at the catalogue's onset angle.
+# - "count": start volume / (2r)^3 particles, the lowest lattice points. The lattice keeps 1.6 r clear of the walls,
+#   so its cross-section is smaller than the cavity's and the liquid stands higher than in the real container:
+#   499 mL in the Gibco bottle at its start tilt stood 10-15 mm above the exit lip (catalogue: 1.3 mm below it) and
+#   relaxed by only 4 mm in 2 s of settling, so it poured before the rotation began. Kept to reproduce older pools.
+SEEDING_MODES = ("level", "count")
 
 
 @dataclass(frozen=True)
@@ -57,12 +66,17 @@ class PourSpec:
     map_cell_radii: float = 1.5  # volume-map cell size in particle radii
     landing_offset_m: float | None = None  # receiver opening centre beyond the exit point; None: the rule below
     wall_factor: float = SIM_WALL_FACTOR  # simulated walls are this many particle radii thick (thinner leak)
+    seeding: str = "level"  # one of SEEDING_MODES
     extra: dict[str, float] = field(default_factory=dict)
 
-    def key(self) -> tuple[str, str, float, float, float, float, float]:
+    def __post_init__(self) -> None:
+        if self.seeding not in SEEDING_MODES:
+            raise ValueError(f"seeding {self.seeding!r} is not one of {', '.join(SEEDING_MODES)}")
+
+    def key(self) -> tuple[str, str, float, float, float, float, float, str]:
         """What identifies a pour within one sweep (a sweep's manifest fixes the scene and fluid parameters)."""
         return (self.container, self.receiver, round(self.start_volume_ml, 3), round(self.angular_speed_deg_s, 4),
-                round(self.stop_angle_deg, 4), round(self.hold_s, 4), round(self.particle_radius_m, 6))
+                round(self.stop_angle_deg, 4), round(self.hold_s, 4), round(self.particle_radius_m, 6), self.seeding)
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -132,14 +146,18 @@ def layout(spec: PourSpec) -> SceneLayout:
     return SceneLayout(spec, exit_local, exit_world, translation, rim_z, floor_z)
 
 
-def initial_particles(spec: PourSpec, lay: SceneLayout) -> FloatArray:
-    """Fluid particle positions (world) at rest in the pourer at its start tilt: the lowest lattice points."""
+@dataclass(frozen=True)
+class InitialLiquid:
+    positions: FloatArray  # world, at rest in the pourer at its start tilt
+    volume_per_particle_ml: float  # the liquid each particle stands for in the pool's volumes
+
+
+def initial_particles(spec: PourSpec, lay: SceneLayout) -> InitialLiquid:
+    """The liquid at the start of a pour: lattice points (spacing 2r) in the pourer's cavity, seeded as
+    ``spec.seeding`` says (see ``SEEDING_MODES``)."""
     pourer = get_container(spec.container)
     r = spec.particle_radius_m
-    d = 2.0 * r
-    particle_volume = PARTICLE_VOLUME_FACTOR * d**3
-    n = int(round(spec.start_volume_ml * 1e-6 / particle_volume))
-    step = d
+    step = 2.0 * r
     v, _ = pourer.interior_mesh()
     lo, hi = v.min(axis=0), v.max(axis=0)
     axes = [np.arange(lo[k] + 0.5 * step, hi[k], step) for k in range(3)]
@@ -149,10 +167,22 @@ def initial_particles(spec: PourSpec, lay: SceneLayout) -> FloatArray:
     grid = grid[inside_cavity(pourer, grid, shrink=1.6 * r)]
     rot, t = lay.pourer_pose(0.0)
     world = grid @ rot.T + t
-    if n > len(world):
-        raise ValueError(f"{spec.start_volume_ml} mL does not fit in {spec.container} at this particle size")
     order = np.argsort(world[:, 2], kind="stable")
-    return world[order[:n]]
+    if spec.seeding == "count":
+        n = int(round(spec.start_volume_ml * 1e-6 / (PARTICLE_VOLUME_FACTOR * step**3)))
+        if n > len(world):
+            raise ValueError(f"{spec.start_volume_ml} mL does not fit in {spec.container} at this particle size")
+        return InitialLiquid(world[order[:n]], PARTICLE_VOLUME_FACTOR * step**3 * 1e6)
+    # The tilted lattice's points are spread evenly in height, so the points below a plane fill the (shrunk) cavity
+    # up to that plane: no half-spacing offset.
+    tilt = pourer.pour_start_tilt_rad
+    surface = pourer.fill_height_for_volume(spec.start_volume_ml, tilt)
+    below = grid @ world_up(tilt) <= surface
+    n = int(below.sum())
+    if n == 0:
+        raise ValueError(f"{spec.start_volume_ml} mL in {spec.container} covers no lattice point at this particle size")
+    chosen = world[below]
+    return InitialLiquid(chosen[np.argsort(chosen[:, 2], kind="stable")], spec.start_volume_ml / n)
 
 
 def classify(lay: SceneLayout, world: FloatArray, theta_rad: float) -> tuple[int, int, int, int]:

@@ -79,6 +79,7 @@ class ContainerDesign:
     onset_relative: bool = False
     scene_max_angle_deg: float | None = None  # receiver placement clears the pourer up to this (default: range top)
     min_stop_angle_deg: float = 0.5
+    seeding: str = "level"  # labpour.planner.sim.scene.SEEDING_MODES
 
     @property
     def placement_max_angle_deg(self) -> float:
@@ -99,6 +100,7 @@ class ContainerDesign:
                         angular_speed_deg_s=angular_speed_deg_s, stop_angle_deg=stop_angle_deg, hold_s=hold_s,
                         particle_radius_m=particle_radius_m or self.particle_radius_m,
                         max_angle_deg=self.placement_max_angle_deg, landing_offset_m=self.landing_offset_m,
+                        seeding=self.seeding,
                         **({"map_cell_radii": map_cell_radii} if map_cell_radii else {}))
 
 
@@ -120,9 +122,13 @@ class ContainerDesign:
 # 200 mL 14.6, 100 mL 19.3), so most of those pours gush. "Gibco_500mL@onset" sweeps the stop angle from 1 deg before
 # to 16 deg past each start volume's onset instead, in the same scene (receiver placed for up to 90 deg), where the
 # 5-100 mL a media change asks for are poured; the pool's bottle pours after the first 187 come from it.
+# Seeding (labpour.planner.sim.scene.SEEDING_MODES): the bottle's liquid starts at the catalogue's level. The
+# flask's pours still use "count": at 2.5 mm particles its 15 mL (a layer 3 mm deep at the start tilt) covers no
+# lattice point of the cavity shrunk by 1.6 r, so "level" needs smaller particles or a thinner shell there.
 DESIGNS = {
     "Cell_Flask_160mL": ContainerDesign("Cell_Flask_160mL", Range(15, 145), Range(2, 50), Range(0.2, 1.8),
-                                        10.0, 0.0025, get_container("Cell_Flask_160mL").pour_landing_offset_m),
+                                        10.0, 0.0025, get_container("Cell_Flask_160mL").pour_landing_offset_m,
+                                        seeding="count"),
     "Gibco_500mL": ContainerDesign("Gibco_500mL", Range(50, 500), Range(20, 90), Range(0.2, 4.0),
                                    15.0, 0.003, get_container("Gibco_500mL").pour_landing_offset_m, seed_offset=1),
     "Gibco_500mL@onset": ContainerDesign("Gibco_500mL", Range(50, 500), Range(-1, 16), Range(0.2, 4.0),
@@ -157,7 +163,7 @@ class SweepConfig:
                                   "hold_s": [d.hold_s.low, d.hold_s.high],
                                   "angular_speed_deg_s": d.angular_speed_deg_s,
                                   "particle_radius_m": d.particle_radius_m,
-                                  "landing_offset_m": d.landing_offset_m}
+                                  "landing_offset_m": d.landing_offset_m, "seeding": d.seeding}
                            for name, d in DESIGNS.items()}}
 
 
@@ -199,7 +205,7 @@ def design(config: SweepConfig) -> list[PourSpec]:
 def record_key(rec: dict[str, Any]) -> tuple[Any, ...]:
     return (rec["container"], rec["receiver"], round(rec["requested_start_volume_ml"], 3),
             round(rec["angular_speed_deg_s"], 4), round(rec["stop_angle_deg"], 4), round(rec["hold_s"], 4),
-            round(rec["particle_radius_m"], 6))
+            round(rec["particle_radius_m"], 6), rec.get("seeding", "count"))  # records before "level" seeding: "count"
 
 
 def read_records(path: Path) -> list[dict[str, Any]]:
@@ -381,10 +387,11 @@ def export(src: Path, dst: Path) -> dict[str, Any]:
     cols = ["container", "receiver", "requested_start_volume_ml", "start_volume_ml", "particles",
             "particle_volume_ml", "angular_speed_deg_s", "stop_angle_deg", "hold_s", "received_ml", "spilled_ml",
             "remaining_ml", "in_flight_at_stop_ml", "settled", "particle_radius_m", "simulated_s", "wall_s",
-            "threads", "engine", "geometry_hash"]
+            "threads", "engine", "geometry_hash", "seeding"]
     lines = [",".join(cols)]
     curves: dict[str, np.ndarray] = {}
     for i, r in enumerate(recs):
+        r = {"seeding": "count", **r}
         lines.append(",".join(str(r[c]) if not isinstance(r[c], float) else f"{r[c]:.6g}" for c in cols))
         curves[f"t_{i}"] = np.asarray(r["curve_t_s"], dtype=np.float32)
         curves[f"received_{i}"] = np.asarray(r["curve_received_ml"], dtype=np.float32)
