@@ -43,8 +43,7 @@ REPLAY_AFTER_S = 1.0  # simulated time after the rotation back ends (the liquid 
 HELD_OUT_EVERY = 4  # rows whose key hashes to 0 mod 4 are held out of the fit
 # Fitted nominal parameters and the physical range each is kept in.
 BOUNDS = {"discharge_coefficient": (0.01, 1.0), "fill_flow_exponent": (0.0, 1.0), "onset_head_m": (0.0, 0.01),
-          "throw_speed_factor": (0.0, 1.5),
-          "stream_spread_m": (0.0005, 0.03), "dribble_spill_fraction": (0.0, 0.5)}
+          "throw_speed_factor": (0.0, 1.5), "stream_spread_m": (0.0005, 0.03), "dribble_spill_fraction": (0.0, 0.5)}
 FITTED = tuple(BOUNDS)
 MAX_EVALUATIONS = 100
 MAX_FLOW_EVALUATIONS = 60

@@ -167,12 +167,12 @@ def initial_particles(spec: PourSpec, lay: SceneLayout) -> InitialLiquid:
     grid = grid[inside_cavity(pourer, grid, shrink=1.6 * r)]
     rot, t = lay.pourer_pose(0.0)
     world = grid @ rot.T + t
-    order = np.argsort(world[:, 2], kind="stable")
     if spec.seeding == "count":
-        n = int(round(spec.start_volume_ml * 1e-6 / (PARTICLE_VOLUME_FACTOR * step**3)))
+        particle_volume_m3 = PARTICLE_VOLUME_FACTOR * step**3
+        n = int(round(spec.start_volume_ml * 1e-6 / particle_volume_m3))
         if n > len(world):
             raise ValueError(f"{spec.start_volume_ml} mL does not fit in {spec.container} at this particle size")
-        return InitialLiquid(world[order[:n]], PARTICLE_VOLUME_FACTOR * step**3 * 1e6)
+        return InitialLiquid(world[np.argsort(world[:, 2], kind="stable")[:n]], particle_volume_m3 * 1e6)
     # The tilted lattice's points are spread evenly in height, so the points below a plane fill the (shrunk) cavity
     # up to that plane: no half-spacing offset.
     tilt = pourer.pour_start_tilt_rad

@@ -40,6 +40,8 @@ from labpour.planner.sim.scene import PourSpec
 from labpour.planner.surface import StaticPour
 
 DEFAULT_RECEIVER = "Cell_Flask_160mL"
+# Records from before pours said how they were seeded were all seeded by count.
+UNRECORDED_SEEDING = "count"
 
 
 @dataclass(frozen=True)
@@ -205,7 +207,7 @@ def design(config: SweepConfig) -> list[PourSpec]:
 def record_key(rec: dict[str, Any]) -> tuple[Any, ...]:
     return (rec["container"], rec["receiver"], round(rec["requested_start_volume_ml"], 3),
             round(rec["angular_speed_deg_s"], 4), round(rec["stop_angle_deg"], 4), round(rec["hold_s"], 4),
-            round(rec["particle_radius_m"], 6), rec.get("seeding", "count"))  # records before "level" seeding: "count"
+            round(rec["particle_radius_m"], 6), rec.get("seeding", UNRECORDED_SEEDING))
 
 
 def read_records(path: Path) -> list[dict[str, Any]]:
@@ -391,7 +393,7 @@ def export(src: Path, dst: Path) -> dict[str, Any]:
     lines = [",".join(cols)]
     curves: dict[str, np.ndarray] = {}
     for i, r in enumerate(recs):
-        r = {"seeding": "count", **r}
+        r = {"seeding": UNRECORDED_SEEDING, **r}
         lines.append(",".join(str(r[c]) if not isinstance(r[c], float) else f"{r[c]:.6g}" for c in cols))
         curves[f"t_{i}"] = np.asarray(r["curve_t_s"], dtype=np.float32)
         curves[f"received_{i}"] = np.asarray(r["curve_received_ml"], dtype=np.float32)
