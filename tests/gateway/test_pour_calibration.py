@@ -22,9 +22,9 @@ POURERS = ("Cell_Flask_160mL", "Gibco_500mL")
 # Upper bounds on the RMSE (mL) of the calibrated model over all shipped pool rows, poured / received.
 # Measured with `python -m labpour.gateway.calibrate_pour` on the 913-row pool (sha256/16 f0ed6171b324e194; the
 # bottle's pours seeded at the catalogue's level), fitted / held-out rows: flask 1.25 / 1.28 and 1.76 / 2.11 mL,
-# bottle 10.21 / 11.00 and 10.23 / 10.28 mL (docs/gateway.md "Pour model"); the bounds leave room for the rows a
+# bottle 6.16 / 6.02 and 7.09 / 7.47 mL (docs/gateway.md "Pour model"); the bounds leave room for the rows a
 # growing pool adds.
-RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (1.7, 2.7), "Gibco_500mL": (11.5, 11.5)}
+RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (1.7, 2.7), "Gibco_500mL": (7.0, 8.0)}
 # Bound on the held-out received error's slope against the start volume (mL per 100 mL of start). Measured:
 # flask −3.0, bottle −0.75; on the count-seeded pool the plain weir (no fill exponent) had −3.7 and −5.1.
 TREND_BOUND_ML_PER_100ML = 4.0

@@ -47,6 +47,7 @@ BOUNDS = {"discharge_coefficient": (0.01, 1.0), "fill_flow_exponent": (0.0, 1.0)
 FITTED = tuple(BOUNDS)
 MAX_EVALUATIONS = 100
 MAX_FLOW_EVALUATIONS = 60
+FLOW_FIT_MAX_LEFT_ML = 100.0
 REPLAY_CHUNKS = 8  # interleaved row chunks per replay when processes share it (rows differ in cost)
 DEFAULT_OUT = Path("services/robot-gateway/reports/pour_calibration")
 CALIBRATION_FILE = Path(__file__).parent / "data" / "pour_calibration.toml"
@@ -188,12 +189,18 @@ def fit_container(pool: Pool, container: str, start: PourParameters,
     parameters to the received volume."""
     rows = [p for p in pool.pours if p.container == container and not p.held_out]
     truth = np.array([[p.left_ml, p.received_ml] for p in rows])
+    # The flow law is fitted where the workflows pour (less than FLOW_FIT_MAX_LEFT_ML left): fitted on every row,
+    # the gushing pours' large volumes ruled the squares and the simplex stopped at h0 1.0 mm, whose held-out
+    # RMSE of the volume that left was twice that of this fit, over all rows too.
+    flow_rows = [i for i, p in enumerate(rows) if p.left_ml < FLOW_FIT_MAX_LEFT_ML]
     evaluations = 0
 
     def errors(params: PourParameters, column: int) -> float:
         nonlocal evaluations
         evaluations += 1
-        return float(np.mean((replay_all(pool, rows, params, executor)[:, column] - truth[:, column]) ** 2))
+        subset = flow_rows if column == 0 else list(range(len(rows)))
+        replayed = replay_all(pool, [rows[i] for i in subset], params, executor)[:, column]
+        return float(np.mean((replayed - truth[subset, column]) ** 2))
 
     # C_d (log scale), k and h_0 (mm) together by a bounded simplex: they trade off strongly (a larger k needs a
     # larger C_d, a larger h_0 too).
@@ -205,7 +212,7 @@ def fit_container(pool: Pool, container: str, start: PourParameters,
 
     lo, hi = BOUNDS["discharge_coefficient"]
     h_lo, h_hi = BOUNDS["onset_head_m"]
-    flow = minimize(lambda x: errors(flowing_at(x), 0), np.array([math.log(0.1), 0.2, 1.0]), method="Nelder-Mead",
+    flow = minimize(lambda x: errors(flowing_at(x), 0), np.array([math.log(0.1), 0.2, 3.0]), method="Nelder-Mead",
                     bounds=[(math.log(lo), math.log(hi)), BOUNDS["fill_flow_exponent"], (h_lo * 1e3, h_hi * 1e3)],
                     options={"xatol": 0.01, "fatol": 0.05, "maxfev": MAX_FLOW_EVALUATIONS})
     flowing, flow_mse = flowing_at(flow.x), float(flow.fun)
