@@ -13,6 +13,9 @@ from labpour.gateway.app import create_app
 from .conftest import make_settings, pour_plan, run, submit, wait
 
 DOOR = {"kind": "device", "device": "incubator", "operation": "open_door"}
+# A stop angle that pours from the cell's 400 mL bottle: about 10 degrees past its flow onset (5.2 degrees from
+# the start tilt). Within a few degrees of the onset the twin, like the simulated pool, lets out nothing.
+FLOWING_STOP_DEG = 15.0
 
 
 def test_pick_place_moves_the_flask_and_records_a_timeline(client: TestClient) -> None:
@@ -196,7 +199,7 @@ def test_pour_follows_the_plan_and_reports_volumes_from_the_pour_model(client: T
     _prepare_pour(client)
     cell = client.get("/cell").json()
     before = client.get("/state").json()["objects"]
-    plan = pour_plan(cell, stop_deg=10.0, speed_deg_s=2.0, hold_s=1.0)
+    plan = pour_plan(cell, stop_deg=FLOWING_STOP_DEG, speed_deg_s=2.0, hold_s=1.0)
     ex = run(client, {"kind": "pour", "plan": plan, "source": "media_bottle", "receiver": "flask_1"})
     assert ex["status"] == "succeeded", ex["error"]
     after = client.get("/state").json()["objects"]
@@ -209,7 +212,7 @@ def test_pour_follows_the_plan_and_reports_volumes_from_the_pour_model(client: T
     assert set(ex["result"]["pour_model"]) >= {"discharge_coefficient", "stream_spread_m"}
     assert ex["result"]["plan_alignment"]["exit_point_offset_mm"] < 1e-3  # the plan used GET /cell's pose
     # A plan made for a receiver somewhere else (here 100 mm off in y) is carried over to the flask.
-    moved = pour_plan(cell, stop_deg=10.0, speed_deg_s=2.0, hold_s=1.0)
+    moved = pour_plan(cell, stop_deg=FLOWING_STOP_DEG, speed_deg_s=2.0, hold_s=1.0)
     moved["trajectory"]["exit_point"][1] += 0.1
     for w in moved["trajectory"]["waypoints"]:
         w["tcp_pose"][1] += 0.1
@@ -226,7 +229,7 @@ def test_the_same_seed_gives_the_same_pour_after_a_reset(client: TestClient) -> 
     results = []
     for _ in range(2):
         _prepare_pour(client)
-        plan = pour_plan(client.get("/cell").json(), stop_deg=10.0, speed_deg_s=2.0, hold_s=0.5)
+        plan = pour_plan(client.get("/cell").json(), stop_deg=FLOWING_STOP_DEG, speed_deg_s=2.0, hold_s=0.5)
         ex = run(client, {"kind": "pour", "plan": plan, "source": "media_bottle", "receiver": "flask_1"})
         assert ex["status"] == "succeeded", ex["error"]
         results.append((ex["poured_ml"], ex["spilled_ml"]))
@@ -237,7 +240,7 @@ def test_the_same_seed_gives_the_same_pour_after_a_reset(client: TestClient) -> 
     reseeded = client.post("/reset", json={"seed": 12345})
     assert reseeded.status_code == 200 and reseeded.json()["seed"] == 12345
     _prepare_pour(client)
-    plan = pour_plan(client.get("/cell").json(), stop_deg=10.0, speed_deg_s=2.0, hold_s=0.5)
+    plan = pour_plan(client.get("/cell").json(), stop_deg=FLOWING_STOP_DEG, speed_deg_s=2.0, hold_s=0.5)
     ex = run(client, {"kind": "pour", "plan": plan, "source": "media_bottle", "receiver": "flask_1"})
     assert ex["status"] == "succeeded" and (ex["poured_ml"], ex["spilled_ml"]) != results[0]
     bad = client.post("/reset", json={"seed": -1})
@@ -467,7 +470,7 @@ def test_urscript_pour_with_an_open_bottle_in_the_gripper_moves_liquid(client: T
     own grasp planner (set-up only); the behaviour is checked over HTTP."""
     _prepare_pour(client)
     cell = client.get("/cell").json()
-    plan = pour_plan(cell, stop_deg=10.0, speed_deg_s=2.0, hold_s=1.0)
+    plan = pour_plan(cell, stop_deg=FLOWING_STOP_DEG, speed_deg_s=2.0, hold_s=1.0)
     gw = client.app.state.gateway  # type: ignore[attr-defined]
     twin = gw.twin
     plan_grasp = twin.cell.plan_grasp(twin.cell.objects["media_bottle"], "decapper")
