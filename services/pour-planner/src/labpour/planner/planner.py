@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from labpour.planner.pool import Pool, PoolSlice
-from labpour.planner.surface import Box, MonotoneSurface, StaticPour
+from labpour.planner.surface import Box, MonotoneSurface, ResidualCorrection, StaticPour
 
 FloatArray = NDArray[np.float64]
 SPILL_WEIGHT = 0.3
@@ -72,12 +72,17 @@ class PairModel:
         poured = sl.received_ml + sl.spilled_ml
         self.poured = MonotoneSurface(self.box, static, scale).fit(x, poured)
         self.spill = MonotoneSurface(self.box, static, scale).fit(x, sl.spilled_ml)
+        # Each surface corrected by its own residuals near the simulated pours (surface.ResidualCorrection).
+        self.poured_correction = ResidualCorrection(static, self.box, x, poured - self.poured(x))
+        self.spill_correction = ResidualCorrection(static, self.box, x, sl.spilled_ml - self.spill(x))
         # No plan is predicted to spill a smaller share of what it pours than any simulation of this pair that poured
         # did (the bottle's stream always wets the outside of its neck: 4-10 % of a gentle pour); the fitted surface
         # alone reaches zero below the data.
         pouring = poured >= 10 * sl.particle_volume_ml
         self.min_spill_share = float((sl.spilled_ml[pouring] / poured[pouring]).min()) if pouring.any() else 0.0
-        recv_fit, _ = self.predict_rows(x)
+        # The uncertainty comes from residuals of predictions that did not see the pour itself.
+        recv_fit, _ = self._combine(x, self.poured(x) + self.poured_correction.leave_one_out(),
+                                    self.spill(x) + self.spill_correction.leave_one_out())
         self.residual = sl.received_ml - recv_fit
         self.speed = float(np.median(sl.speed_deg_s))
 
@@ -91,9 +96,11 @@ class PairModel:
 
     def predict_rows(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(received, spilled) mL at rows of (start volume, stop angle, hold)."""
-        start = x[:, 0]
-        poured = np.clip(self.poured(x), 0.0, start)
-        spill = np.minimum(np.maximum(self.spill(x), self.min_spill_share * poured), poured)
+        return self._combine(x, self.poured(x) + self.poured_correction(x), self.spill(x) + self.spill_correction(x))
+
+    def _combine(self, x: FloatArray, poured: FloatArray, spill: FloatArray) -> tuple[FloatArray, FloatArray]:
+        poured = np.clip(poured, 0.0, x[:, 0])
+        spill = np.minimum(np.maximum(spill, self.min_spill_share * poured), poured)
         return poured - spill, spill
 
     def predict(self, start: float, angle: FloatArray, hold: FloatArray) -> tuple[FloatArray, FloatArray]:

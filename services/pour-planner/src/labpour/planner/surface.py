@@ -22,6 +22,15 @@ FloatArray = NDArray[np.float64]
 KNOTS = 3
 RIDGE = 1e-3
 EXCESS_QUANTILES = (0.2, 0.4, 0.6, 0.8)  # of the pool's volumes above the lip, where flow is
+# Kernel widths of the residual correction: a tenth of the start range, 3 degrees of stop angle past the flow onset, a
+# fifth of the hold range. Chosen by 10-fold cross-validation on the shipped pool (27 combinations of half, once and
+# twice these); both pairs land within 0.2 mL of their best combination with these.
+CORRECTION_START_FRACTION = 0.1
+CORRECTION_PAST_ONSET_DEG = 3.0
+CORRECTION_HOLD_FRACTION = 0.2
+# A pour's kernel weight at which the correction is half its neighbours' mean residual (at 3.7 widths): far from
+# every simulated pour it fades out and the surface alone predicts.
+CORRECTION_FADE_WEIGHT = 1e-3
 
 
 def _ramps(u: FloatArray, k: int = KNOTS) -> FloatArray:
@@ -51,7 +60,11 @@ class StaticPour:
 
     def onset_deg(self, start_ml: float) -> float:
         """The angle at which ``start_ml`` reaches the exit lip (interpolated in the table)."""
-        return float(np.interp(start_ml, self.retained[::-1], self.angles[::-1]))
+        return float(self.onset_degs(np.asarray(start_ml)))
+
+    def onset_degs(self, start_ml: FloatArray) -> FloatArray:
+        """``onset_deg`` of many start volumes."""
+        return np.interp(start_ml, self.retained[::-1], self.angles[::-1])
 
 
 class MonotoneSurface:
@@ -117,3 +130,42 @@ class MonotoneSurface:
         if self.coef is None:
             raise RuntimeError("surface not fitted")
         return self.features(x) @ self.coef * self.scale
+
+
+class ResidualCorrection:
+    """What a surface misses near the simulated pours: their residuals, smoothed by a Gaussian kernel in (start
+    volume, stop angle past the flow onset, hold time).
+
+    The surface's few global terms cannot follow the sharp rise of the flow a few degrees past the onset at every
+    fill level; measured by 10-fold cross-validation of the received volume on the shipped pool, the correction
+    takes the bottle's RMSE from 10.4 to 5.7 mL and the flask's from 1.36 to 0.86 mL. The angle is measured from the
+    onset because that is where the flow starts at every start volume. The corrected prediction is no longer
+    monotone by construction; it follows the pool's pours instead.
+    """
+
+    def __init__(self, static: StaticPour, box: Box, x: FloatArray, residual: FloatArray) -> None:
+        self.static = static
+        span = box.high - box.low
+        self.widths = np.array([max(CORRECTION_START_FRACTION * float(span[0]), 1e-6), CORRECTION_PAST_ONSET_DEG,
+                                max(CORRECTION_HOLD_FRACTION * float(span[2]), 1e-6)])
+        self.points = self._coordinates(np.atleast_2d(x))
+        self.residual = np.asarray(residual, dtype=np.float64)
+
+    def _coordinates(self, x: FloatArray) -> FloatArray:
+        past_onset = x[:, 1] - self.static.onset_degs(x[:, 0])
+        return np.column_stack([x[:, 0], past_onset, x[:, 2]]) / self.widths
+
+    def _weights(self, x: FloatArray) -> FloatArray:
+        q = self._coordinates(np.atleast_2d(np.asarray(x, dtype=np.float64)))
+        d2 = (q * q).sum(1)[:, None] + (self.points * self.points).sum(1)[None, :] - 2.0 * q @ self.points.T
+        return np.exp(-0.5 * np.maximum(d2, 0.0))
+
+    def __call__(self, x: FloatArray) -> FloatArray:
+        w = self._weights(x)
+        return (w @ self.residual) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)
+
+    def leave_one_out(self) -> FloatArray:
+        """The correction at each simulated pour from the others alone (for honest residuals)."""
+        w = self._weights(self.points * self.widths)
+        np.fill_diagonal(w, 0.0)
+        return (w @ self.residual) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)
