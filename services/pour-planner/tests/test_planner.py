@@ -125,3 +125,32 @@ def test_angle_edge_is_judged_against_the_angles_simulated_from_that_start_volum
     assert not any("stop angle" in w for w in inside.warnings)
     beyond = m._finish("surface", 480.0, 20.0, hi + 5.0, 2.0, 20.0, 1.0, 0.3, 480.0, None)
     assert beyond.near_edge and any("stop angle" in w for w in beyond.warnings)
+
+
+def test_residual_correction_follows_a_sharp_onset_the_surface_cannot_and_fades_away_from_the_pool():
+    # The flow rises within a few degrees past each start volume's onset, as the bottle's pours do.
+    static = StaticPour("Gibco_500mL", 60)
+    rng = np.random.default_rng(7)
+
+    def pours(n):
+        v = rng.uniform(100, 500, n)
+        onset = static.onset_degs(v)
+        a, h = onset + rng.uniform(-1, 16, n), rng.uniform(0.2, 4.0, n)
+        poured = 40.0 * (1 - np.exp(-np.clip(a - onset, 0, None) / 2.0)) * h / 4.0
+        return v, a, h, poured
+
+    v, a, h, poured = pours(400)
+    sl = PoolSlice("Gibco_500mL", "Cell_Flask_160mL", v, a, h, np.full(len(v), 15.0), 0.95 * poured, 0.05 * poured,
+                   v - poured, 0.2, list(range(len(v))))
+    m = PairModel(sl)
+    tv, ta, th, tpoured = pours(200)
+    x = np.column_stack([tv, ta, th])
+    corrected = m.predict_rows(x)[0]
+    surface_only = np.clip(m.poured(x), 0.0, tv) - np.clip(m.spill(x), 0.0, None)
+    truth = 0.95 * tpoured
+    rmse_corrected = math.sqrt(np.mean((corrected - truth) ** 2))
+    rmse_surface = math.sqrt(np.mean((surface_only - truth) ** 2))
+    assert rmse_corrected < 0.7 * rmse_surface
+    # far from every simulated pour (45 degrees past the onset, where none was simulated) the correction is gone
+    far = np.array([[300.0, float(static.onset_deg(300.0)) + 45.0, 2.0]])
+    assert abs(float(m.poured_correction(far)[0])) < 1e-3
