@@ -153,4 +153,4 @@ def test_residual_correction_follows_a_sharp_onset_the_surface_cannot_and_fades_
     assert rmse_corrected < 0.7 * rmse_surface
     # far from every simulated pour (45 degrees past the onset, where none was simulated) the correction is gone
     far = np.array([[300.0, float(static.onset_deg(300.0)) + 45.0, 2.0]])
-    assert abs(float(m.poured_correction(far)[0])) < 1e-3
+    assert np.abs(m.correction(far)).max() < 1e-3

@@ -73,16 +73,16 @@ class PairModel:
         self.poured = MonotoneSurface(self.box, static, scale).fit(x, poured)
         self.spill = MonotoneSurface(self.box, static, scale).fit(x, sl.spilled_ml)
         # Each surface corrected by its own residuals near the simulated pours (surface.ResidualCorrection).
-        self.poured_correction = ResidualCorrection(static, self.box, x, poured - self.poured(x))
-        self.spill_correction = ResidualCorrection(static, self.box, x, sl.spilled_ml - self.spill(x))
+        self.correction = ResidualCorrection(static, self.box, x, np.column_stack([poured - self.poured(x),
+                                                                                   sl.spilled_ml - self.spill(x)]))
         # No plan is predicted to spill a smaller share of what it pours than any simulation of this pair that poured
         # did (the bottle's stream always wets the outside of its neck: 4-10 % of a gentle pour); the fitted surface
         # alone reaches zero below the data.
         pouring = poured >= 10 * sl.particle_volume_ml
         self.min_spill_share = float((sl.spilled_ml[pouring] / poured[pouring]).min()) if pouring.any() else 0.0
         # The uncertainty comes from residuals of predictions that did not see the pour itself.
-        recv_fit, _ = self._combine(x, self.poured(x) + self.poured_correction.leave_one_out(),
-                                    self.spill(x) + self.spill_correction.leave_one_out())
+        loo = self.correction.leave_one_out()
+        recv_fit, _ = self._combine(x, self.poured(x) + loo[:, 0], self.spill(x) + loo[:, 1])
         self.residual = sl.received_ml - recv_fit
         self.speed = float(np.median(sl.speed_deg_s))
 
@@ -96,7 +96,8 @@ class PairModel:
 
     def predict_rows(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(received, spilled) mL at rows of (start volume, stop angle, hold)."""
-        return self._combine(x, self.poured(x) + self.poured_correction(x), self.spill(x) + self.spill_correction(x))
+        fix = self.correction(x)
+        return self._combine(x, self.poured(x) + fix[:, 0], self.spill(x) + fix[:, 1])
 
     def _combine(self, x: FloatArray, poured: FloatArray, spill: FloatArray) -> tuple[FloatArray, FloatArray]:
         poured = np.clip(poured, 0.0, x[:, 0])

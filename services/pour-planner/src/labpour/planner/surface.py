@@ -143,13 +143,14 @@ class ResidualCorrection:
     monotone by construction; it follows the pool's pours instead.
     """
 
-    def __init__(self, static: StaticPour, box: Box, x: FloatArray, residual: FloatArray) -> None:
+    def __init__(self, static: StaticPour, box: Box, x: FloatArray, residuals: FloatArray) -> None:
+        """``residuals``: (pours, k), one column per corrected quantity (they share the kernel weights)."""
         self.static = static
         span = box.high - box.low
         self.widths = np.array([max(CORRECTION_START_FRACTION * float(span[0]), 1e-6), CORRECTION_PAST_ONSET_DEG,
                                 max(CORRECTION_HOLD_FRACTION * float(span[2]), 1e-6)])
         self.points = self._coordinates(np.atleast_2d(x))
-        self.residual = np.asarray(residual, dtype=np.float64)
+        self.residuals = np.asarray(residuals, dtype=np.float64).reshape(len(self.points), -1)
 
     def _coordinates(self, x: FloatArray) -> FloatArray:
         past_onset = x[:, 1] - self.static.onset_degs(x[:, 0])
@@ -162,10 +163,10 @@ class ResidualCorrection:
 
     def __call__(self, x: FloatArray) -> FloatArray:
         w = self._weights(x)
-        return (w @ self.residual) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)
+        return (w @ self.residuals) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)[:, None]
 
     def leave_one_out(self) -> FloatArray:
         """The correction at each simulated pour from the others alone (for honest residuals)."""
         w = self._weights(self.points * self.widths)
         np.fill_diagonal(w, 0.0)
-        return (w @ self.residual) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)
+        return (w @ self.residuals) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)[:, None]
