@@ -154,3 +154,11 @@ def test_residual_correction_follows_a_sharp_onset_the_surface_cannot_and_fades_
     # far from every simulated pour (45 degrees past the onset, where none was simulated) the correction is gone
     far = np.array([[300.0, float(static.onset_deg(300.0)) + 45.0, 2.0]])
     assert np.abs(m.correction(far)).max() < 1e-3
+
+
+def test_the_planning_grid_predicts_what_the_rows_predict():
+    # the grid factorises the correction's kernel by dimension; it must agree with the pour-by-pour evaluation
+    m = PairModel(make_slice(n=150, seed=2, noise=0.5))
+    angles, holds, recv, spill = m.planning_grid(320.0)
+    by_rows = m.predict(320.0, angles, holds)
+    assert np.allclose(recv, by_rows[0], atol=1e-9) and np.allclose(spill, by_rows[1], atol=1e-9)

@@ -23,6 +23,7 @@ FloatArray = NDArray[np.float64]
 SPILL_WEIGHT = 0.3
 NEIGHBOURS = 8
 EDGE_FRACTION = 0.05  # a request this close (fraction of the covered span) to a range end is "near the edge"
+GRID_ANGLES, GRID_HOLDS = 193, 33  # the planning grid over the covered angle/hold box, before refinement
 SPARSE_DISTANCE = 0.2  # nearest pool pour farther than this (unit-cube distance): the plan rests on few pours
 MIN_POURS = 6
 
@@ -108,6 +109,16 @@ class PairModel:
         x = np.column_stack([np.full(np.size(angle), start), np.ravel(angle), np.ravel(hold)])
         return self.predict_rows(x)
 
+    def planning_grid(self, start: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box."""
+        angle_axis = np.linspace(float(self.box.low[1]), float(self.box.high[1]), GRID_ANGLES)
+        hold_axis = np.linspace(float(self.box.low[2]), float(self.box.high[2]), GRID_HOLDS)
+        angles, holds = (g.ravel() for g in np.meshgrid(angle_axis, hold_axis, indexing="ij"))
+        x = np.column_stack([np.full(angles.size, start), angles, holds])
+        fix = self.correction.on_grid(start, angle_axis, hold_axis)
+        recv, spill = self._combine(x, self.poured(x) + fix[:, 0], self.spill(x) + fix[:, 1])
+        return angles, holds, recv, spill
+
     def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float, int]:
         """(count, residual std, distance of the nearest, pool row of the nearest) of the pool pours nearest to
         a plan, in the unit cube of the covered ranges."""
@@ -166,8 +177,7 @@ class PairModel:
         self.check_start(start)
         a_lo, a_hi = float(self.box.low[1]), float(self.box.high[1])
         h_lo, h_hi = float(self.box.low[2]), float(self.box.high[2])
-        angles, holds = np.meshgrid(np.linspace(a_lo, a_hi, 193), np.linspace(h_lo, h_hi, 33), indexing="ij")
-        recv, spill = self.predict(start, angles, holds)
+        angles, holds, recv, spill = self.planning_grid(start)
         cost = np.abs(recv - target) + SPILL_WEIGHT * spill
         feasible = np.ones_like(cost, dtype=bool) if max_spill is None else spill <= max_spill
         if not feasible.any():
@@ -184,7 +194,7 @@ class PairModel:
             raise PlanningError("body.target_volume_ml", f"target {target:g} mL is more than the simulations deliver "
                                 f"from {start:g} mL (at most {reach_hi:.1f} mL)", [0.0, round(reach_hi, 2)])
         best = int(np.argmin(np.where(feasible, cost, np.inf)))
-        a0, h0 = float(angles.ravel()[best]), float(holds.ravel()[best])
+        a0, h0 = float(angles[best]), float(holds[best])
 
         def objective(p: FloatArray) -> float:
             r, s = self.predict(start, np.array([p[0]]), np.array([p[1]]))
@@ -200,10 +210,7 @@ class PairModel:
 
     def grid_costs(self, start: float, targets: FloatArray) -> FloatArray:
         """Least surface cost for many targets from one start volume, on the planning grid (no refinement)."""
-        a_lo, a_hi = float(self.box.low[1]), float(self.box.high[1])
-        h_lo, h_hi = float(self.box.low[2]), float(self.box.high[2])
-        angles, holds = np.meshgrid(np.linspace(a_lo, a_hi, 193), np.linspace(h_lo, h_hi, 33), indexing="ij")
-        recv, spill = self.predict(start, angles, holds)
+        _, _, recv, spill = self.planning_grid(start)
         return (np.abs(recv[None, :] - targets[:, None]) + SPILL_WEIGHT * spill[None, :]).min(axis=1)
 
     def lookup_costs(self, start: float, targets: FloatArray) -> FloatArray:

@@ -165,6 +165,18 @@ class ResidualCorrection:
         w = self._weights(x)
         return (w @ self.residuals) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)[:, None]
 
+    def on_grid(self, start: float, angles: FloatArray, holds: FloatArray) -> FloatArray:
+        """``__call__`` on the grid of ``angles`` × ``holds`` (ravelled, angle-major) from one start volume: the
+        kernel factorises by dimension there, so the grid costs two small products instead of a weight per pair."""
+        past_onset = (np.asarray(angles, dtype=np.float64) - self.static.onset_deg(start)) / self.widths[1]
+        w_start = np.exp(-0.5 * (start / self.widths[0] - self.points[:, 0]) ** 2)
+        w_angle = np.exp(-0.5 * (past_onset[:, None] - self.points[None, :, 1]) ** 2) * w_start
+        w_hold = np.exp(-0.5 * (np.asarray(holds, dtype=np.float64)[:, None] / self.widths[2]
+                                - self.points[None, :, 2]) ** 2)
+        weight = (w_angle @ w_hold.T).ravel()
+        totals = np.stack([((w_angle * r) @ w_hold.T).ravel() for r in self.residuals.T], axis=1)
+        return totals / (weight + CORRECTION_FADE_WEIGHT)[:, None]
+
     def leave_one_out(self) -> FloatArray:
         """The correction at each simulated pour from the others alone (for honest residuals)."""
         w = self._weights(self.points * self.widths)
