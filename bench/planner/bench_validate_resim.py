@@ -89,10 +89,15 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     results = args.out / f"resim-{args.method}-{pool.digest}.jsonl"
     done = [json.loads(line) for line in results.read_text().splitlines() if line.strip()] if results.exists() else []
-    key = lambda r: (r["container"], r["start_ml"], r["target_ml"])  # noqa: E731
+    # A result belongs to a request and to the plan made for it: a changed planner plans anew, and its plans are
+    # simulated anew rather than judged by an earlier planner's results.
+    key = lambda r: (r["container"], r["start_ml"], r["target_ml"], r["angle_deg"], r["hold_s"], r["speed_deg_s"])  # noqa: E731
+    wanted = requests(planner, args.n, args.method)
+    wanted_keys = {key(q) for q in wanted}
+    done = [r for r in done if key(r) in wanted_keys]
     seen = {key(r) for r in done}
-    todo = [q for q in requests(planner, args.n, args.method) if key(q) not in seen]
-    print(f"{len(done)} re-simulations already done, {len(todo)} to run on {args.workers} workers", flush=True)
+    todo = [q for q in wanted if key(q) not in seen]
+    print(f"{len(done)} of these plans already re-simulated, {len(todo)} to run on {args.workers} workers", flush=True)
     with ThreadPoolExecutor(max_workers=max(1, args.workers)) as ex, results.open("a", encoding="utf-8") as fh:
         futures = [ex.submit(simulate, q, args.cache) for q in todo]
         for k, fut in enumerate(as_completed(futures), 1):
