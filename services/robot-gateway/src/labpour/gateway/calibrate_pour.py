@@ -182,8 +182,8 @@ def rmse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2))) if len(a) else float("nan")
 
 
-def fit_container(pool: Pool, container: str, start: PourParameters,
-                  executor: Executor | None = None) -> tuple[PourParameters, dict[str, Any]]:
+def fit_container(pool: Pool, container: str, start: PourParameters, executor: Executor | None = None,
+                  warm: bool = False) -> tuple[PourParameters, dict[str, Any]]:
     """Least squares over the fitted rows, in two steps: the volume that leaves depends on the flow law alone
     (C_d and the fill exponent k; lip width fixed), so those are fitted to it first; then the stream's landing
     parameters to the received volume."""
@@ -212,7 +212,11 @@ def fit_container(pool: Pool, container: str, start: PourParameters,
 
     lo, hi = BOUNDS["discharge_coefficient"]
     h_lo, h_hi = BOUNDS["onset_head_m"]
-    flow = minimize(lambda x: errors(flowing_at(x), 0), np.array([math.log(0.1), 0.2, 3.0]), method="Nelder-Mead",
+    # Cold, the simplex starts where the flow law is plausible for any container (C_d 0.1, k 0.2, h_0 3 mm): the
+    # uncalibrated model's C_d of 0.62 lets a bottle gush. Warm, it starts from ``start`` (a calibration).
+    cold = np.array([math.log(0.1), 0.2, 3.0])
+    warm_x0 = np.array([math.log(start.discharge_coefficient), start.fill_flow_exponent, start.onset_head_m * 1e3])
+    flow = minimize(lambda x: errors(flowing_at(x), 0), warm_x0 if warm else cold, method="Nelder-Mead",
                     bounds=[(math.log(lo), math.log(hi)), BOUNDS["fill_flow_exponent"], (h_lo * 1e3, h_hi * 1e3)],
                     options={"xatol": 0.01, "fatol": 0.05, "maxfev": MAX_FLOW_EVALUATIONS})
     flowing, flow_mse = flowing_at(flow.x), float(flow.fun)
@@ -328,14 +332,16 @@ def report_md(path: Path, pool: Pool, fits: dict[str, dict[str, Any]], pool_dir:
     path.write_text("\n".join(lines))
 
 
-def calibrate(pool: Pool, refit: set[str], executor: Executor | None = None) -> dict[str, dict[str, Any]]:
+def calibrate(pool: Pool, refit: set[str], executor: Executor | None = None,
+              warm: bool = False) -> dict[str, dict[str, Any]]:
     """Fit the containers in ``refit``; the pool's others keep their current calibrated parameters (their rows did
-    not change; their row numbers may have) and are evaluated again on this pool."""
+    not change; their row numbers may have) and are evaluated again on this pool. ``warm``: each fit starts from the
+    current calibration instead of the uncalibrated model (the report's "before" is then that calibration)."""
     fits: dict[str, dict[str, Any]] = {}
     for container in sorted({p.container for p in pool.pours}):
-        start = PourParameters()  # the uncalibrated model
+        start = PourParameters.nominal(container) if warm else PourParameters()  # else the uncalibrated model
         if container in refit:
-            params, info = fit_container(pool, container, start, executor)
+            params, info = fit_container(pool, container, start, executor, warm=warm)
         else:
             params, info = PourParameters.nominal(container), {"evaluations": 0, "carried_over": True}
         sample = next(p for p in pool.pours if p.container == container)
@@ -362,12 +368,15 @@ def main(argv: list[str] | None = None) -> None:
                          "calibrated parameters, evaluated again on this pool")
     ap.add_argument("--write-calibration", action="store_true", help=f"write {CALIBRATION_FILE.name}")
     ap.add_argument("--workers", type=int, default=1, help="processes that replay the pool's rows")
+    ap.add_argument("--from-calibration", action="store_true",
+                    help="start each fit from the current calibration, not the uncalibrated model (after the pool "
+                         "grew: fewer evaluations; the report's 'before' is then the current calibration)")
     args = ap.parse_args(argv)
     t0 = time.time()
     pool = load_pool(args.pool)
     refit = set(args.containers or {p.container for p in pool.pours})
     with ProcessPoolExecutor(args.workers) if args.workers > 1 else nullcontext() as executor:
-        fits = calibrate(pool, refit, executor)
+        fits = calibrate(pool, refit, executor, warm=args.from_calibration)
     args.out.mkdir(parents=True, exist_ok=True)
     scatter_png(args.out / "twin_vs_sph.png", fits)
     report_md(args.out / "README.md", pool, fits, args.pool, time.time() - t0)
