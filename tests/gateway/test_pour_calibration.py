@@ -26,7 +26,7 @@ POURERS = ("Cell_Flask_160mL", "Gibco_500mL")
 # growing pool adds.
 RMSE_BOUNDS_ML = {"Cell_Flask_160mL": (1.7, 2.7), "Gibco_500mL": (7.0, 8.0)}
 # Bound on the held-out received error's slope against the start volume (mL per 100 mL of start). Measured:
-# flask −3.0, bottle −0.75; on the count-seeded pool the plain weir (no fill exponent) had −3.7 and −5.1.
+# flask −3.0, bottle −1.54; on the count-seeded pool the plain weir (no fill exponent) had −3.7 and −5.1.
 TREND_BOUND_ML_PER_100ML = 4.0
 
 

@@ -74,16 +74,15 @@ class PairModel:
         self.poured = MonotoneSurface(self.box, static, scale).fit(x, poured)
         self.spill = MonotoneSurface(self.box, static, scale).fit(x, sl.spilled_ml)
         # Each surface corrected by its own residuals near the simulated pours (surface.ResidualCorrection).
-        self.correction = ResidualCorrection(static, self.box, x, np.column_stack([poured - self.poured(x),
-                                                                                   sl.spilled_ml - self.spill(x)]))
+        surfaces = self._surfaces(x)
+        self.correction = ResidualCorrection(static, self.box, x, np.column_stack([poured, sl.spilled_ml]) - surfaces)
         # No plan is predicted to spill a smaller share of what it pours than any simulation of this pair that poured
         # did (the bottle's stream always wets the outside of its neck: 4-10 % of a gentle pour); the fitted surface
         # alone reaches zero below the data.
         pouring = poured >= 10 * sl.particle_volume_ml
         self.min_spill_share = float((sl.spilled_ml[pouring] / poured[pouring]).min()) if pouring.any() else 0.0
         # The uncertainty comes from residuals of predictions that did not see the pour itself.
-        loo = self.correction.leave_one_out()
-        recv_fit, _ = self._combine(x, self.poured(x) + loo[:, 0], self.spill(x) + loo[:, 1])
+        recv_fit, _ = self._corrected(x, surfaces + self.correction.leave_one_out())
         self.residual = sl.received_ml - recv_fit
         self.speed = float(np.median(sl.speed_deg_s))
 
@@ -97,12 +96,17 @@ class PairModel:
 
     def predict_rows(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(received, spilled) mL at rows of (start volume, stop angle, hold)."""
-        fix = self.correction(x)
-        return self._combine(x, self.poured(x) + fix[:, 0], self.spill(x) + fix[:, 1])
+        return self._corrected(x, self._surfaces(x) + self.correction(x))
 
-    def _combine(self, x: FloatArray, poured: FloatArray, spill: FloatArray) -> tuple[FloatArray, FloatArray]:
-        poured = np.clip(poured, 0.0, x[:, 0])
-        spill = np.minimum(np.maximum(spill, self.min_spill_share * poured), poured)
+    def _surfaces(self, x: FloatArray) -> FloatArray:
+        """(n, 2): the poured and spill surfaces at rows ``x``, uncorrected."""
+        return np.column_stack([self.poured(x), self.spill(x)])
+
+    def _corrected(self, x: FloatArray, poured_spill: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(received, spilled) from corrected (poured, spill) columns, within what the start volume and the pair's
+        least spill share allow."""
+        poured = np.clip(poured_spill[:, 0], 0.0, x[:, 0])
+        spill = np.minimum(np.maximum(poured_spill[:, 1], self.min_spill_share * poured), poured)
         return poured - spill, spill
 
     def predict(self, start: float, angle: FloatArray, hold: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -115,8 +119,7 @@ class PairModel:
         hold_axis = np.linspace(float(self.box.low[2]), float(self.box.high[2]), GRID_HOLDS)
         angles, holds = (g.ravel() for g in np.meshgrid(angle_axis, hold_axis, indexing="ij"))
         x = np.column_stack([np.full(angles.size, start), angles, holds])
-        fix = self.correction.on_grid(start, angle_axis, hold_axis)
-        recv, spill = self._combine(x, self.poured(x) + fix[:, 0], self.spill(x) + fix[:, 1])
+        recv, spill = self._corrected(x, self._surfaces(x) + self.correction.on_grid(start, angle_axis, hold_axis))
         return angles, holds, recv, spill
 
     def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float, int]:

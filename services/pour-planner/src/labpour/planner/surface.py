@@ -138,7 +138,7 @@ class ResidualCorrection:
 
     The surface's few global terms cannot follow the sharp rise of the flow a few degrees past the onset at every
     fill level; measured by 10-fold cross-validation of the received volume on the shipped pool, the correction
-    takes the bottle's RMSE from 10.4 to 5.7 mL and the flask's from 1.36 to 0.86 mL. The angle is measured from the
+    takes the bottle's RMSE from 10.43 to 5.54 mL and the flask's from 1.36 to 0.85 mL. The angle is measured from the
     onset because that is where the flow starts at every start volume. The corrected prediction is no longer
     monotone by construction; it follows the pool's pours instead.
     """
@@ -161,9 +161,14 @@ class ResidualCorrection:
         d2 = (q * q).sum(1)[:, None] + (self.points * self.points).sum(1)[None, :] - 2.0 * q @ self.points.T
         return np.exp(-0.5 * np.maximum(d2, 0.0))
 
+    @staticmethod
+    def _faded(totals: FloatArray, weight: FloatArray) -> FloatArray:
+        """Weighted residual sums over their weights, with the fade weight that takes them to zero far away."""
+        return totals / (weight + CORRECTION_FADE_WEIGHT)[:, None]
+
     def __call__(self, x: FloatArray) -> FloatArray:
         w = self._weights(x)
-        return (w @ self.residuals) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)[:, None]
+        return self._faded(w @ self.residuals, w.sum(axis=1))
 
     def on_grid(self, start: float, angles: FloatArray, holds: FloatArray) -> FloatArray:
         """``__call__`` on the grid of ``angles`` × ``holds`` (ravelled, angle-major) from one start volume: the
@@ -173,12 +178,11 @@ class ResidualCorrection:
         w_angle = np.exp(-0.5 * (past_onset[:, None] - self.points[None, :, 1]) ** 2) * w_start
         w_hold = np.exp(-0.5 * (np.asarray(holds, dtype=np.float64)[:, None] / self.widths[2]
                                 - self.points[None, :, 2]) ** 2)
-        weight = (w_angle @ w_hold.T).ravel()
         totals = np.stack([((w_angle * r) @ w_hold.T).ravel() for r in self.residuals.T], axis=1)
-        return totals / (weight + CORRECTION_FADE_WEIGHT)[:, None]
+        return self._faded(totals, (w_angle @ w_hold.T).ravel())
 
     def leave_one_out(self) -> FloatArray:
         """The correction at each simulated pour from the others alone (for honest residuals)."""
         w = self._weights(self.points * self.widths)
         np.fill_diagonal(w, 0.0)
-        return (w @ self.residuals) / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)[:, None]
+        return self._faded(w @ self.residuals, w.sum(axis=1))

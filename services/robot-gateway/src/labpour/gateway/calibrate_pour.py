@@ -193,14 +193,16 @@ def fit_container(pool: Pool, container: str, start: PourParameters, executor: E
     # the gushing pours' large volumes ruled the squares and the simplex stopped at h0 1.0 mm, whose held-out
     # RMSE of the volume that left was twice that of this fit, over all rows too.
     flow_rows = [i for i, p in enumerate(rows) if p.left_ml < FLOW_FIT_MAX_LEFT_ML]
+    # per fitted column (0: volume that left, 1: received): the rows it is fitted on
+    subsets = {0: flow_rows, 1: list(range(len(rows)))}
+    pours_of = {column: [rows[i] for i in subset] for column, subset in subsets.items()}
     evaluations = 0
 
     def errors(params: PourParameters, column: int) -> float:
         nonlocal evaluations
         evaluations += 1
-        subset = flow_rows if column == 0 else list(range(len(rows)))
-        replayed = replay_all(pool, [rows[i] for i in subset], params, executor)[:, column]
-        return float(np.mean((replayed - truth[subset, column]) ** 2))
+        replayed = replay_all(pool, pours_of[column], params, executor)[:, column]
+        return float(np.mean((replayed - truth[subsets[column], column]) ** 2))
 
     # C_d (log scale), k and h_0 (mm) together by a bounded simplex: they trade off strongly (a larger k needs a
     # larger C_d, a larger h_0 too).
