@@ -2,9 +2,11 @@
 
 Each run is workflow B (change media) with ``--wash-ml`` from the wash bottle and ``--media-ml`` from
 the media bottle: camera → vision ``/estimate-volume`` fused with the inventory's belief → planner
-``/plan-pour`` → gateway pour, as the orchestrator does them. ``--runs`` runs give ``--runs`` pours at each
-target (the paper: start volumes 100–500 mL, RMSE 21.4 and 26.2 mL at 30 and 50 mL on the real UR5e).
-The error is received − target, where received is what the twin says arrived in the flask.
+``/plan-pour`` → gateway pour → the balance under the flask holder → top-ups, as the orchestrator does
+them (``labpour.orchestrator.dosing``; the orchestrator's settings say how many top-ups, 0 for one
+open-loop pour). ``--runs`` runs give ``--runs`` doses at each target (the paper: start volumes 100–500 mL,
+RMSE 21.4 and 26.2 mL at 30 and 50 mL on the real UR5e, one open-loop pour each). The error is received −
+target, where received is what the twin says arrived in the flask over all pours of the dose.
 
 The bottles start full (``--full-ml``, 495 mL) and fall from run to run. Before a run that would start a
 bottle below ``--min-start`` + its target, a person replaces both: the twin is reset with new bottles and a
@@ -26,30 +28,32 @@ import time
 from typing import Any
 
 from bench.orchestrator.common import OUT, Lims, append, load, start
+from labpour.orchestrator.report import doses
 
 BOTTLES = {"add-liquid-wash": "wash_bottle", "add-liquid-media": "media_bottle"}
 PAPER_RMSE = {30.0: 21.4, 50.0: 26.2}
 
 
 def pours_of(run: dict[str, Any]) -> list[dict[str, Any]]:
-    """One row per pour module of a finished (or stopped) change-media run."""
+    """One row per add-liquid module of a finished (or stopped) change-media run: the dose over its pours."""
     steps = {s["id"]: s for s in run.get("steps", [])}
+    dosed = {d["module"]: d for d in doses(run)}
     rows = []
     for module, bottle in BOTTLES.items():
         estimate = (steps.get(f"{module}.estimate") or {}).get("result") or {}
         plan = (steps.get(f"{module}.plan") or {}).get("result") or {}
         pour = steps.get(f"{module}.pour") or {}
+        dose = dosed.get(module)
         row: dict[str, Any] = {
             "bottle": bottle, "run_id": run["run_id"], "true_start_ml": estimate.get("twin_true_volume_ml"),
             "camera_ml": estimate.get("camera_volume_ml"), "camera_sd_ml": estimate.get("camera_sd_ml"),
             "prior_ml": estimate.get("prior_volume_ml"), "prior_sd_ml": estimate.get("prior_sd_ml"),
             "fused_ml": estimate.get("volume_ml"), "fused_sd_ml": estimate.get("volume_sd_ml"),
             "planned_ml": plan.get("planned_received_ml"), "planned_spill_ml": plan.get("planned_spill_ml")}
-        if pour.get("status") == "succeeded":
-            result = pour["result"]
-            row.update(status="poured", target_ml=result["target_ml"], received_ml=result["received_ml"],
-                       poured_ml=result["poured_ml"], spilled_ml=result["spilled_ml"],
-                       error_ml=result["received_ml"] - result["target_ml"])
+        if pour.get("status") == "succeeded" and dose is not None and dose["target_ml"] is not None:
+            row.update(status="poured", target_ml=dose["target_ml"], received_ml=dose["received_ml"],
+                       poured_ml=dose["poured_ml"], spilled_ml=dose["spilled_ml"], pours=dose["pours"],
+                       weighed_ml=dose["weighed_ml"], error_ml=dose["received_ml"] - dose["target_ml"])
         else:
             row.update(status="not poured", reason=run.get("reason") or run["status"])
         rows.append(row)
@@ -65,9 +69,9 @@ def _f(value: float | None, spec: str = ".1f") -> str:
 
 
 def summary(rows: list[dict[str, Any]]) -> str:
-    lines = ["| target mL | pours | not poured | true start mL | RMSE (received − target) mL | mean error mL | "
-             "max abs error mL | mean spilled mL | camera start RMSE mL | fused start RMSE mL | "
-             "fused start within 2 sd | paper RMSE (real UR5e) mL |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| target mL | doses | not poured | pours per dose | true start mL | RMSE (received − target) mL | "
+             "mean error mL | max abs error mL | mean spilled mL | camera start RMSE mL | fused start RMSE mL | "
+             "fused start within 2 sd | paper RMSE (real UR5e) mL |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     stopped: list[str] = []
     for target in sorted({r["target_ml"] for r in rows}):
         mine = [r for r in rows if r["target_ml"] == target]
@@ -78,7 +82,9 @@ def summary(rows: list[dict[str, Any]]) -> str:
         inside = sum(abs(r["fused_ml"] - r["true_start_ml"]) <= 2 * r["fused_sd_ml"] for r in seen)
         start_range = f"{min(starts):.0f}–{max(starts):.0f}" if starts else "–"
         lines.append(
-            f"| {target:g} | {len(poured)} | {len(mine) - len(poured)} | {start_range} | {_f(_rmse(errors), '.2f')} | "
+            f"| {target:g} | {len(poured)} | {len(mine) - len(poured)} | "
+            f"{_f(statistics.mean(r.get('pours', 1) for r in poured) if poured else None, '.2f')} | {start_range} | "
+            f"{_f(_rmse(errors), '.2f')} | "
             f"{_f(statistics.mean(errors) if errors else None, '+.2f')} | "
             f"{_f(max(map(abs, errors)) if errors else None, '.2f')} | "
             f"{_f(statistics.mean(r['spilled_ml'] for r in poured) if poured else None)} | "
@@ -136,8 +142,9 @@ def main() -> None:
                     head = f"[{n}/{len(todo)}] {row['bottle']} {row['target_ml']:g} mL from {_f(row['true_start_ml'])} mL"
                     if row["status"] == "poured":
                         print(f"{head} (camera {_f(row['camera_ml'])}, believed {_f(row['prior_ml'])}, fused "
-                              f"{_f(row['fused_ml'])} ± {_f(row['fused_sd_ml'])}): planned {row['planned_ml']:.1f}, "
-                              f"received {row['received_ml']:.1f}, error {row['error_ml']:+.1f} mL", flush=True)
+                              f"{_f(row['fused_ml'])} ± {_f(row['fused_sd_ml'])}): first pour planned "
+                              f"{row['planned_ml']:.1f}, {row['pours']} pours, weighed {_f(row['weighed_ml'], '.2f')}, "
+                              f"received {row['received_ml']:.2f}, error {row['error_ml']:+.2f} mL", flush=True)
                     else:
                         print(f"{head}: not poured: {row['reason']}", flush=True)
         finally:

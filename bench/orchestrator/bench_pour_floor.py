@@ -9,7 +9,10 @@ parameters and ``--draws`` times with the per-pour variations the twin draws for
 (``PourParameters.randomised``). Nominal RMSE: what planning and the model's calibration leave. With the draws:
 what an open-loop pour can reach in the twin even from a perfectly known start volume. Then, for one start and
 target, how the spread falls with the hold (the stop angle set so the nominal model delivers the target),
-including holds longer than the pool simulated. No network, no services; about a minute.
+including holds longer than the pool simulated. Last, the same with the balance under the flask holder: the
+dose as the orchestrator pours it (``labpour.orchestrator.dosing`` at its default settings: a first pour below
+the target, weighed top-ups), each pour with its own draw of the variations. No network, no services; a few
+minutes.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import numpy as np
 
 from labpour.gateway.calibrate_pour import PoolPour, load_pool, replay, scene_of
 from labpour.gateway.pour import PourParameters
+from labpour.orchestrator.dosing import DosingRule
 from labpour.planner.planner import Planner
 from labpour.planner.pool import Pool, shipped_pool_dir
 
@@ -30,6 +34,29 @@ RECEIVER = "Cell_Flask_160mL"
 
 def received(pour: PoolPour, params: PourParameters, scene: tuple[float, float]) -> float:
     return replay(pour, params, *scene).received_ml
+
+
+def dosed(planner: Planner, template: PoolPour, scene: tuple[float, float], rule: DosingRule, container: str,
+          start: float, target: float, rng: np.random.Generator) -> tuple[float, int]:
+    """(received, pours) of one dose: each pour planned from the bottle's volume, replayed with a new draw of
+    the per-pour variations, weighed exactly (the balance's 0.02 g is far below what matters here)."""
+    def pour(volume: float, aim: float) -> tuple[float, float, float]:
+        plan = planner.plan(container, RECEIVER, volume, aim, None, "surface")
+        replayed = replay(replace(template, start_volume_ml=volume, stop_angle_deg=plan.stop_angle_deg,
+                                  hold_s=plan.hold_s, angular_speed_deg_s=plan.angular_speed_deg_s),
+                          PourParameters.randomised(rng, container), *scene)
+        return replayed.received_ml, replayed.left_ml, plan.predicted_received_ml
+
+    aim, _ = rule.first_aim(target)
+    got, left, planned = pour(start, aim)
+    volume, measured, pours = start - left, got, 1
+    for top_up in range(1, rule.top_ups + 1):
+        top_up_aim, _ = rule.top_up_aim(target, top_up, measured, got, planned)
+        if top_up_aim is None:
+            break
+        got, left, planned = pour(volume, top_up_aim)
+        volume, measured, pours = volume - left, measured + got, pours + 1
+    return measured, pours
 
 
 def angle_for(pour: PoolPour, target: float, params: PourParameters, scene: tuple[float, float]) -> float:
@@ -93,6 +120,20 @@ def main() -> None:
         drawn = [received(pour, PourParameters.randomised(rng, args.container), scene) for _ in range(args.draws)]
         print(f"| {hold:g} | {pour.stop_angle_deg:.2f} | {statistics.mean(drawn):.1f} ± {statistics.pstdev(drawn):.1f} |",
               flush=True)
+
+    rule = DosingRule()
+    print(f"\nWith the balance: {rule}, {args.draws} doses per start\n")
+    print("| target mL | RMSE mL | mean error mL | max abs error mL | pours per dose | open-loop RMSE (above) mL |")
+    print("|---|---|---|---|---|---|")
+    for target, _, with_draws in summary:
+        errors, pours = [], []
+        for start in (float(s) for s in args.starts.split(",")):
+            for _ in range(args.draws):
+                got, n = dosed(planner, template, scene, rule, args.container, start, target, rng)
+                errors.append(got - target)
+                pours.append(n)
+        print(f"| {target:g} | {float(np.sqrt(np.mean(np.square(errors)))):.2f} | {statistics.mean(errors):+.2f} | "
+              f"{max(map(abs, errors)):.2f} | {statistics.mean(pours):.2f} | {with_draws:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

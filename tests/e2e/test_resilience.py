@@ -10,7 +10,7 @@ import pytest
 
 from .conftest import TERMINAL, Cell, start_stopped
 from .test_workflow_change_media import PARAMETERS as CHANGE_MEDIA_PARAMETERS
-from .test_workflows import assert_each_action_once, assert_pours_recorded
+from .test_workflows import assert_each_action_once, assert_pours_recorded, poured_from_bottles
 
 
 def kill(cell: Cell, service: str) -> None:
@@ -33,7 +33,7 @@ def killed_and_restarted_mid(cell: Cell, workflow: str, predicate, **body) -> di
     events = cell.orchestrator.get(f"/runs/{run_id}/events").text
     assert "event: step.reconciling" in events and "event: step.reconciled" in events
     assert_each_action_once(cell, run)
-    assert all(s["status"] == "succeeded" for s in run["steps"])
+    assert all(s["status"] in ("succeeded", "skipped") for s in run["steps"])
     return run
 
 
@@ -51,14 +51,14 @@ def test_orchestrator_killed_mid_pour_resumes_without_repeating(cell: Cell) -> N
     before = cell.truth()["objects"]
     run = killed_and_restarted_mid(cell, "change-media", lambda s: s["kind"] == "pour" and s["status"] == "running"
                                    and s["execution_id"], parameters=CHANGE_MEDIA_PARAMETERS)
-    pours = [s for s in run["steps"] if s["kind"] == "pour"]
-    assert sorted(p["attempts"] for p in pours) == [1, 2]  # the pour in flight, then its reconciling attempt
+    pours = [s for s in run["steps"] if s["kind"] == "pour" and s["status"] == "succeeded"]
+    # The pour in flight, then its reconciling attempt; every other pour ran once.
+    assert sorted(p["attempts"] for p in pours) == [1] * (len(pours) - 1) + [2]
     assert_pours_recorded(run)
     truth = cell.truth()["objects"]
-    for pour, bottle in zip(pours, ("wash_bottle", "media_bottle"), strict=True):
-        # Each bottle lost exactly what its one pour recorded: the reconciled pour was not poured again.
-        assert truth[bottle]["liquid_ml"] == pytest.approx(before[bottle]["liquid_ml"] - pour["result"]["poured_ml"],
-                                                           abs=0.5), bottle
+    for bottle, poured in poured_from_bottles(run).items():
+        # Each bottle lost exactly what its pours recorded: the reconciled pour was not poured again.
+        assert truth[bottle]["liquid_ml"] == pytest.approx(before[bottle]["liquid_ml"] - poured, abs=0.5), bottle
 
 
 def test_gateway_killed_mid_move_is_never_sent_again_without_a_person(cell: Cell) -> None:

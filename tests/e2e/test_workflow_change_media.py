@@ -1,15 +1,17 @@
 """Workflow B end to end on the live stack (twin at max speed), through public APIs only.
 
-The media pour asks for 30 mL: a volume the planner's shipped simulation pool covers from the media
-bottle (Gibco_500mL); the workflow's default (60 mL, the paper's) is beyond it today."""
+Both liquids are dosed to 30 mL: a first pour aimed below the target, then top-ups weighed on the balance
+under the flask holder."""
 
 from __future__ import annotations
 
 import httpx
 import pytest
 
+from labpour.orchestrator.report import doses
+
 from .conftest import Cell
-from .test_workflows import assert_each_action_once, assert_pours_recorded, assert_record_matches_truth
+from .test_workflows import assert_each_action_once, assert_pours_recorded, assert_record_matches_truth, poured_from_bottles
 
 PARAMETERS = {"wash_ml": 30.0, "media_ml": 30.0}
 
@@ -20,19 +22,35 @@ def test_change_media(cell: Cell) -> None:
     run = cell.wait(run_id, {"finishedSuccessfully", "finishedWithError", "waitingForOperator"})
     assert run["status"] == "finishedSuccessfully", run["reason"]
     assert run["progress_pct"] == 100.0
-    pours = [s for s in run["steps"] if s["kind"] == "pour"]
-    assert [p["id"] for p in pours] == ["add-liquid-wash.pour", "add-liquid-media.pour"]
-    assert [p["result"]["target_ml"] for p in pours] == [PARAMETERS["wash_ml"], PARAMETERS["media_ml"]]
+    pours = [s for s in run["steps"] if s["kind"] == "pour" and s["status"] == "succeeded"]
+    assert [p["id"] for p in pours if "top-up" not in p["id"]] == ["add-liquid-wash.pour", "add-liquid-media.pour"]
     truth = cell.truth()["objects"]
     assert_pours_recorded(run)
     assert_record_matches_truth(cell, truth, [run["flask"], "media_bottle", "wash_bottle", "waste"])
-    for pour, bottle in zip(pours, ("wash_bottle", "media_bottle"), strict=True):
+    for bottle, poured in poured_from_bottles(run).items():
         # What left each bottle is what the run recorded as poured from it.
-        assert truth[bottle]["liquid_ml"] == pytest.approx(before[bottle]["liquid_ml"] - pour["result"]["poured_ml"],
-                                                           abs=0.5), bottle
+        assert truth[bottle]["liquid_ml"] == pytest.approx(before[bottle]["liquid_ml"] - poured, abs=0.5), bottle
+    dosed = {d["module"]: d for d in doses(run)}
+    for module, param in (("add-liquid-wash", "wash_ml"), ("add-liquid-media", "media_ml")):
+        dose = dosed[module]
+        assert dose["target_ml"] == PARAMETERS[param]
+        # The balance weighed what the twin says arrived, to a few hundredths of a mL.
+        assert dose["weighed_ml"] == pytest.approx(dose["received_ml"], abs=0.1), dose
+        # The first pour aimed below the target; weighed top-ups brought the flask to it.
+        assert dose["first_planned_ml"] < PARAMETERS[param]
+        weighs = [s for s in run["steps"] if s["id"].startswith(module) and s["id"].endswith(".weigh")
+                  and s["status"] == "succeeded"]
+        assert len(weighs) == dose["pours"]
+        last = weighs[-1]["result"]
+        assert last["deficit_ml"] <= 1.0 or dose["pours"] == 4, last  # within tolerance, or out of top-ups
+        assert abs(dose["received_ml"] - dose["target_ml"]) < 5.0, dose
     flask = truth[run["flask"]]
-    # Spent media and wash went to the waste; the flask holds what the last pour delivered.
-    assert flask["liquid_ml"] == pytest.approx(pours[1]["result"]["received_ml"], abs=0.5)
+    # Spent media and wash went to the waste; the flask holds what the media pours delivered, and the record
+    # says so to the balance's precision.
+    assert flask["liquid_ml"] == pytest.approx(dosed["add-liquid-media"]["received_ml"], abs=0.5)
+    record = {i["name"]: i for i in cell.orchestrator.get("/inventory").json()["items"]}
+    assert record[run["flask"]]["volume_ml"] == pytest.approx(flask["liquid_ml"], abs=0.1)
+    assert record[run["flask"]]["volume_sd_ml"] < 0.1
     assert flask["capped"] and flask["location"].startswith("incubator_shelf_")
     empties = [s for s in run["steps"] if s["kind"] == "empty"]
     assert len(empties) == 2
@@ -46,13 +64,16 @@ def test_change_media(cell: Cell) -> None:
         low, high = sorted((r["camera_volume_ml"], r["prior_volume_ml"]))
         assert low - 1e-6 <= r["volume_ml"] <= high + 1e-6, r
         assert r["volume_sd_ml"] <= min(r["prior_sd_ml"], r["camera_sd_ml"]) + 1e-6, r
-    plans = [s for s in run["steps"] if s["kind"] == "plan"]
-    assert [p["result"]["start_volume_ml"] for p in plans] == [e["result"]["volume_ml"] for e in estimates]
-    record = {i["name"]: i for i in cell.orchestrator.get("/inventory").json()["items"]}
-    # The media bottle's belief after the pour: the fused start less the plan's predicted pour, less sure by its sd.
-    media_estimate, media_pour = estimates[1]["result"], pours[1]["result"]
+    first_plans = [s for s in run["steps"] if s["kind"] == "plan" and "top-up" not in s["id"]]
+    assert [p["result"]["start_volume_ml"] for p in first_plans] == [e["result"]["volume_ml"] for e in estimates]
+    # The media bottle's belief after the dose: the fused start less what the plans predicted left it, corrected
+    # by what the balance weighed; less sure than the estimate by the plans' sd.
+    media_steps = [s for s in run["steps"] if s["id"].startswith("add-liquid-media") and s["status"] == "succeeded"]
+    planned_out = sum(s["result"]["expected_poured_ml"] for s in media_steps if s["kind"] == "pour")
+    corrections = sum(s["result"].get("correction_ml", 0.0) for s in media_steps if s["kind"] == "weigh")
+    media_estimate = estimates[1]["result"]
     assert record["media_bottle"]["volume_ml"] == pytest.approx(
-        media_estimate["volume_ml"] - media_pour["expected_poured_ml"], abs=1e-2)
+        media_estimate["volume_ml"] - planned_out - corrections, abs=1e-2)
     assert record["media_bottle"]["volume_sd_ml"] > media_estimate["volume_sd_ml"]
     assert_each_action_once(cell, run)
     # The record of the run's effects: the journal names the run for each inventory change it made.

@@ -22,13 +22,30 @@ def assert_each_action_once(cell: Cell, run: dict) -> None:
     assert len(mine) == len(steps), "a physical action ran more than once"
 
 
+BOTTLE_OF_MODULE = {"add-liquid-wash": "wash_bottle", "add-liquid-media": "media_bottle"}
+
+
+def poured_from_bottles(run: dict) -> dict[str, float]:
+    """What the run's pours recorded leaving each bottle (first pours and top-ups)."""
+    poured = dict.fromkeys(BOTTLE_OF_MODULE.values(), 0.0)
+    for step in run["steps"]:
+        tag = step["id"].split(".", 1)[0]
+        if step["kind"] == "pour" and step["status"] == "succeeded" and tag in BOTTLE_OF_MODULE:
+            poured[BOTTLE_OF_MODULE[tag]] += step["result"]["poured_ml"]
+    return poured
+
+
 def assert_pours_recorded(run: dict) -> None:
-    """Every pour of the run recorded what the twin says left the source and arrived in the receiver."""
-    pours = [s for s in run["steps"] if s["kind"] == "pour"]
+    """Every pour of the run recorded what the twin says left the source and arrived in the receiver; a
+    pour that did not run was skipped (a top-up the balance found unnecessary) and says why."""
+    pours = [s for s in run["steps"] if s["kind"] == "pour" and s["status"] != "skipped"]
     assert pours
+    assert all(s["result"]["skipped"] for s in run["steps"] if s["status"] == "skipped")
     for pour in pours:
         result = pour["result"]
-        assert result["poured_ml"] > 0 and result["received_ml"] > 0, pour["id"]
+        # A first pour delivers; a small top-up may stop short of the flow onset and deliver nothing.
+        assert result["poured_ml"] >= 0 and result["received_ml"] >= 0, pour["id"]
+        assert "top-up" in pour["id"] or result["received_ml"] > 0, pour["id"]
         assert result["received_ml"] <= result["poured_ml"] + 1e-2, pour["id"]
 
 

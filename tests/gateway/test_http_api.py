@@ -225,6 +225,35 @@ def test_pour_follows_the_plan_and_reports_volumes_from_the_pour_model(client: T
     assert capped["status"] == "failed" and "capped" in capped["error"]["message"]
 
 
+BALANCE_TARE = {"kind": "device", "device": "balance", "operation": "tare"}
+BALANCE_WEIGH = {"kind": "device", "device": "balance", "operation": "weigh"}
+
+
+def test_the_balance_under_the_flask_holder_weighs_what_a_pour_delivered(client: TestClient) -> None:
+    from labpour.core.liquids import density_g_per_ml
+
+    empty_pan = run(client, BALANCE_WEIGH)
+    assert empty_pan["status"] == "succeeded" and empty_pan["result"]["on_pan"] is None
+    _prepare_pour(client)
+    tare = run(client, BALANCE_TARE)
+    assert tare["result"]["on_pan"] == "flask_1" and tare["result"]["net_g"] == 0.0
+    # The tared flask with its 50 mL of spent media, the holder and the flask's own mass lie on the pan.
+    assert tare["result"]["gross_g"] > empty_pan["result"]["gross_g"] + 50.0
+    assert tare["simulated_s"] >= 2.0  # a stable reading waits for the pan to settle
+    before = client.get("/state").json()["objects"]["flask_1"]["liquid_ml"]
+    plan = pour_plan(client.get("/cell").json(), stop_deg=FLOWING_STOP_DEG, speed_deg_s=2.0, hold_s=1.0)
+    assert run(client, {"kind": "pour", "plan": plan, "source": "media_bottle", "receiver": "flask_1"})["status"] \
+        == "succeeded"
+    received = client.get("/state").json()["objects"]["flask_1"]["liquid_ml"] - before
+    assert received > 1.0
+    weighed = run(client, BALANCE_WEIGH)["result"]
+    assert weighed["unit"] == "g" and weighed["stable"] is True
+    # 0.01 g readability, 0.01 g repeatability: the net reading is the media's mass to a few hundredths.
+    assert abs(weighed["net_g"] - received * density_g_per_ml("media")) < 0.06
+    assert round(weighed["net_g"] * 100) == weighed["net_g"] * 100
+    assert client.get("/devices").json()["balance"]["on_pan"] == "flask_1"
+
+
 def test_the_same_seed_gives_the_same_pour_after_a_reset(client: TestClient) -> None:
     results = []
     for _ in range(2):
@@ -275,7 +304,7 @@ def test_unreachable_pour_plan_is_422_before_any_motion(client: TestClient) -> N
 
 def test_devices_microscope_decapper_trypsin_heater(client: TestClient) -> None:
     devices = client.get("/devices").json()
-    assert set(devices) == {"incubator", "microscope", "decapper", "trypsin_dispenser", "heater"}
+    assert set(devices) == {"incubator", "microscope", "decapper", "trypsin_dispenser", "heater", "balance"}
     assert run(client, {"kind": "device", "device": "microscope", "operation": "capture"})["status"] == "failed"
     run(client, DOOR)
     run(client, {"kind": "pick_place", "object": "flask_1", "from_location": "incubator_shelf_1",

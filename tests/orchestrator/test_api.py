@@ -38,8 +38,16 @@ def test_workflows_are_declared_with_preconditions_and_effects(client: TestClien
     change = client.get("/workflows/change-media").json()
     assert change["parameters"]["wash_ml"] == 30.0 and change["parameters"]["media_ml"] == 60.0
     pours = [s for s in change["steps"] if s["kind"] == "pour"]
-    assert len(pours) == 2
+    # Wash and media: a first pour and up to three weighed top-ups each.
+    assert [s["id"] for s in pours if "top-up" not in s["id"]] == ["add-liquid-wash.pour", "add-liquid-media.pour"]
+    assert len(pours) == 8
     assert all(s["preconditions"] and s["effects"] for s in pours)
+    weighs = [s for s in change["steps"] if s["kind"] == "weigh" and s["id"].endswith(".weigh")]
+    assert len(weighs) == 8
+    # The balance's reading replaces the plan's prediction: the flask gains, the bottle loses the difference.
+    assert all("flask.volume_ml += @correction_ml" in s["effects"] for s in weighs)
+    assert all("media.volume_ml -= @correction_ml" in s["effects"] or "wash.volume_ml -= @correction_ml"
+               in s["effects"] for s in weighs)
     # The inventory moves what the plan predicts, with the plan's uncertainty.
     assert all("flask.volume_ml += @expected_received_ml" in s["effects"] for s in pours)
     assert all("flask.volume_sd_ml ⊕= @moved_sd_ml" in s["effects"] for s in pours)

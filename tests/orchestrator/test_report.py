@@ -46,3 +46,34 @@ def test_a_plan_without_a_curve_gets_no_curve_figure(tmp_path: Path) -> None:
     page = index.read_text()
     assert "change-media-001-pour.png" in page and "received-curve" not in page
     assert not (tmp_path / "without" / "change-media-001-received-curve.png").exists()
+
+
+def test_a_dose_over_several_weighed_pours_is_one_row_against_its_target(tmp_path: Path) -> None:
+    from labpour.orchestrator.report import doses
+
+    def step(index: int, step_id: str, kind: str, status: str, result: dict[str, Any]) -> dict[str, Any]:
+        return {"index": index, "id": step_id, "module": "add-liquid", "kind": kind, "status": status,
+                "result": result, "simulated_s": 5.0, "wall_s": 0.05, "execution_id": None}
+
+    def pour(received: float, planned: float) -> dict[str, Any]:
+        return {"target_ml": planned, "predicted_received_ml": planned, "poured_ml": received + 0.2,
+                "received_ml": received, "spilled_ml": 0.2}
+
+    run = {"run_id": "run_2", "workflow": "change-media", "flask": "flask_1", "status": "finishedSuccessfully",
+           "reason": None, "simulated_robot_s": 30.0, "steps": [
+               step(0, "add-liquid-media.tare", "weigh", "succeeded", {"measured_ml": 0.0}),
+               step(1, "add-liquid-media.pour", "pour", "succeeded", pour(41.0, 40.0)),
+               step(2, "add-liquid-media.weigh", "weigh", "succeeded", {"target_ml": 50.0, "measured_ml": 40.98,
+                                                                         "pour_measured_ml": 40.98}),
+               step(3, "add-liquid-media.top-up-1.pour", "pour", "succeeded", pour(8.4, 9.0)),
+               step(4, "add-liquid-media.top-up-1.weigh", "weigh", "succeeded",
+                    {"target_ml": 50.0, "measured_ml": 49.37, "pour_measured_ml": 8.39}),
+               step(5, "add-liquid-media.top-up-2.pour", "pour", "skipped", {"skipped": "the flask holds 49.4"}),
+           ]}
+    (dose,) = doses(run)
+    assert dose["module"] == "add-liquid-media" and dose["target_ml"] == 50.0 and dose["pours"] == 2
+    assert dose["weighed_ml"] == 49.37 and dose["first_planned_ml"] == 40.0
+    assert abs(dose["received_ml"] - 49.4) < 1e-9 and abs(dose["spilled_ml"] - 0.4) < 1e-9
+    page = write_report([RunRecord(run=run, wall_s=3.0)], tmp_path / "dosed", "max").read_text()
+    assert "<td>add-liquid-media</td><td>50.0</td><td>2</td><td>49.37</td><td>49.40</td><td>-0.60</td>" in page
+    assert (tmp_path / "dosed" / "change-media-volumes.png").read_bytes().startswith(PNG)

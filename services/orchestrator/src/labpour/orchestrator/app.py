@@ -68,7 +68,7 @@ def run_view(session: Any, run: RunRow, engine: Engine | None = None) -> Run:
     # Plain rows, not ORM objects: this is the hot path of GET /runs/{id}.
     rows = session.execute(select(*StepRow.__table__.columns).where(StepRow.run_id == run.id)
                            .order_by(StepRow.idx)).all()
-    done = sum(1 for r in rows if r.status == "succeeded")
+    done = sum(1 for r in rows if r.status in ("succeeded", "skipped"))
     current = next((r.step_id for r in rows if r.idx == run.current_index), None) \
         if run.status not in TERMINAL_STATUSES else None
     queue_position = None

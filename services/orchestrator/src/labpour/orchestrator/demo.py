@@ -64,16 +64,19 @@ def follow(client: httpx.Client, run_id: str, workflow: str, out: Any = sys.stdo
 
 def _print_event(client: httpx.Client, run_id: str, workflow: str, event: dict[str, Any], out: Any) -> None:
     kind, data = event["type"], event["data"]
-    if kind in ("step.succeeded", "step.retry", "step.failed", "run.started", "run.finished", "run.waitingForOperator"):
+    if kind in ("step.succeeded", "step.skipped", "step.retry", "step.failed", "run.started", "run.finished",
+                "run.waitingForOperator"):
         run = client.get(f"/runs/{run_id}").json()
         head = f"[{workflow:<15} {run['progress_pct']:5.1f}%  robot {run['simulated_robot_s']:7.1f} s]"
         if kind == "step.succeeded":
             summary = data.get("summary", {})
             extra = "  ".join(f"{k}={v:.1f}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()
                               if k in ("volume_ml", "target_ml", "received_ml", "poured_ml", "confluence_pct",
-                                       "planned_received_ml", "cell_count"))
+                                       "planned_received_ml", "cell_count", "measured_ml", "deficit_ml"))
             eta = run.get("estimated_remaining_s")
             print(f"{head} {data['step']:<40} ok   {extra}" + (f"  (≈{eta:.0f} s left)" if eta else ""), file=out)
+        elif kind == "step.skipped":
+            print(f"{head} {data['step']:<40} skip {data.get('summary', {}).get('skipped', '')}", file=out)
         elif kind == "run.finished":
             print(f"{head} finished: {data['status']}" + (f" ({data['reason']})" if data.get("reason") else ""),
                   file=out)

@@ -45,6 +45,11 @@ class StepOutcome:
     result: dict[str, Any]
     simulated_s: float | None = None
     execution_id: str | None = None
+    skipped: str | None = None  # why the step had nothing to do (then no effects apply)
+
+
+def skip(reason: str) -> StepOutcome:
+    return StepOutcome(result={"skipped": reason}, skipped=reason)
 
 
 def step_key(run_id: str, idx: int, generation: int) -> str:
@@ -224,16 +229,17 @@ class Engine:
                 srow = session.get(StepRow, (run.id, idx))
                 run_row = session.get(RunRow, run.id)
                 assert srow is not None and run_row is not None
-                srow.status = "succeeded"
+                srow.status = "skipped" if outcome.skipped else "succeeded"
                 srow.result = {**{k: v for k, v in srow.result.items() if k != "needs_new_key"}, **outcome.result}
                 srow.execution_id = outcome.execution_id
                 srow.simulated_s = outcome.simulated_s
                 srow.finished_at = utcnow()
                 srow.wall_s = round(time.monotonic() - started, 4) if attempt == 0 or srow.wall_s is None else srow.wall_s
-                self._apply_effects(session, run_row, step.effects, srow.result)
+                if not outcome.skipped:
+                    self._apply_effects(session, run_row, step.effects, srow.result)
                 run_row.current_index = idx + 1
                 self._finished_steps += 1
-                self.store.add_event(session, run.id, "step.succeeded", {
+                self.store.add_event(session, run.id, f"step.{srow.status}", {
                     "index": idx, "step": step.id, "simulated_s": outcome.simulated_s,
                     "summary": {k: v for k, v in outcome.result.items() if isinstance(v, int | float | str | bool)},
                 })

@@ -8,6 +8,7 @@ MICROSCOPE = "microscope"
 DECAPPER = "decapper"
 HEATER = "heater"
 TRYPSIN_DISPENSER = "trypsin_dispenser"
+BALANCE = "balance"  # under the flask holder
 
 INCUBATOR_SLOTS = ("incubator_shelf_1", "incubator_shelf_2", "incubator_shelf_3")
 STORAGE_SLOTS = tuple(f"storage_slot_{i}" for i in range(1, 6))

@@ -33,6 +33,27 @@ class RunRecord:
     true_confluence: float | None = None  # the twin's, for comparison with the analysis
 
 
+def doses(run: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per add-liquid module of a run (``GET /runs/{id}``): its target, how many pours it took,
+    what the balance weighed and what the twin says arrived (the sum over its pours)."""
+    rows: dict[str, dict[str, Any]] = {}
+    for step in run.get("steps", []):
+        if step["module"] != "add-liquid" or step["kind"] not in ("pour", "weigh") or step["status"] != "succeeded":
+            continue
+        tag = step["id"].split(".", 1)[0]
+        row = rows.setdefault(tag, {"module": tag, "target_ml": None, "pours": 0, "weighed_ml": None,
+                                    "received_ml": 0.0, "poured_ml": 0.0, "spilled_ml": 0.0, "first_planned_ml": None})
+        result = step["result"]
+        if step["kind"] == "pour":
+            row["pours"] += 1
+            row["first_planned_ml"] = row["first_planned_ml"] if row["pours"] > 1 else result["predicted_received_ml"]
+            for key in ("received_ml", "poured_ml", "spilled_ml"):
+                row[key] += float(result.get(key) or 0.0)
+        elif "measured_ml" in result and "target_ml" in result:
+            row["weighed_ml"], row["target_ml"] = result["measured_ml"], result["target_ml"]
+    return list(rows.values())
+
+
 def true_volume_before(record: RunRecord, step_index: int, name: str) -> float | None:
     """The twin's volume of ``name`` at a step: from the next pour/empty from it (the twin reports the
     source's volume before it), else from the execution records' final states before the step."""
@@ -134,7 +155,7 @@ def received_curve_figure(step: dict[str, Any], plan: dict[str, Any], path: Path
     return _save(fig, path)
 
 
-def volumes_figure(rows: list[dict[str, Any]], pours: list[dict[str, Any]], path: Path) -> str:
+def volumes_figure(rows: list[dict[str, Any]], dosed: list[dict[str, Any]], path: Path) -> str:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     if rows:
         labels = [r["step"].split(".")[0] for r in rows]
@@ -148,12 +169,13 @@ def volumes_figure(rows: list[dict[str, Any]], pours: list[dict[str, Any]], path
         axes[0].set_ylabel("mL")
         axes[0].set_title("volume estimates vs the twin")
         axes[0].legend(fontsize=7)
-    if pours:
-        x = range(len(pours))
-        axes[1].bar([i - 0.27 for i in x], [p["target_ml"] for p in pours], 0.27, label="target")
-        axes[1].bar(list(x), [p["planned_ml"] for p in pours], 0.27, label="planned")
-        axes[1].bar([i + 0.27 for i in x], [p["received_ml"] for p in pours], 0.27, label="received (twin)")
-        axes[1].set_xticks(list(x), [p["step"].split(".")[0] for p in pours], fontsize=7, rotation=15)
+    if dosed:
+        x = range(len(dosed))
+        axes[1].bar([i - 0.3 for i in x], [d["target_ml"] or 0 for d in dosed], 0.2, label="target")
+        axes[1].bar([i - 0.1 for i in x], [d["first_planned_ml"] or 0 for d in dosed], 0.2, label="first pour planned")
+        axes[1].bar([i + 0.1 for i in x], [d["weighed_ml"] or 0 for d in dosed], 0.2, label="weighed (balance)")
+        axes[1].bar([i + 0.3 for i in x], [d["received_ml"] for d in dosed], 0.2, label="received (twin)")
+        axes[1].set_xticks(list(x), [f"{d['module']}\n{d['pours']} pours" for d in dosed], fontsize=7)
         axes[1].set_ylabel("mL")
         axes[1].set_title("poured vs target")
         axes[1].legend(fontsize=7)
@@ -230,8 +252,10 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
                 continue
             plan_step = plans.get(step["id"].rsplit(".", 1)[0] + ".plan")
             plan = (plan_step or {}).get("result", {}).get("plan")
+            weighed = next((s for s in run["steps"] if s["id"] == step["id"].rsplit(".", 1)[0] + ".weigh"), None)
             pours.append({"step": step["id"], "target_ml": step["result"]["target_ml"],
                           "planned_ml": step["result"]["predicted_received_ml"],
+                          "weighed_ml": (weighed or {}).get("result", {}).get("pour_measured_ml"),
                           "received_ml": step["result"].get("received_ml", 0.0)})
             if plan:
                 figures.append((pour_figure(step, plan, out / f"{wf}-{step['index']:03d}-pour.png"),
@@ -240,8 +264,9 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
                 if curve:
                     figures.append((curve, f"received volume over time of the simulated pour nearest to the plan of "
                                            f"{step['id']}, with the target and the twin's received volume"))
-        if estimates or pours:
-            figures.append((volumes_figure(estimates, pours, out / f"{wf}-volumes.png"), "volumes"))
+        dosed = doses(run)
+        if estimates or dosed:
+            figures.append((volumes_figure(estimates, dosed, out / f"{wf}-volumes.png"), "volumes"))
         analysis = next((s["result"] for s in run["steps"] if s["kind"] == "analyze" and s["status"] == "succeeded"),
                         None)
         if analysis and analysis.get("image") in record.images:
@@ -261,7 +286,13 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
             for e in estimates)
         pour_rows = "".join(
             f"<tr><td>{html.escape(p['step'])}</td><td>{p['target_ml']:.1f}</td><td>{p['planned_ml']:.1f}</td>"
-            f"<td>{p['received_ml']:.1f}</td><td>{p['received_ml'] - p['target_ml']:+.1f}</td></tr>" for p in pours)
+            f"<td>{_fmt(p['weighed_ml'], '.2f')}</td><td>{p['received_ml']:.2f}</td>"
+            f"<td>{p['received_ml'] - p['target_ml']:+.1f}</td></tr>" for p in pours)
+        dose_rows = "".join(
+            f"<tr><td>{html.escape(d['module'])}</td><td>{_fmt(d['target_ml'], '.1f')}</td><td>{d['pours']}</td>"
+            f"<td>{_fmt(d['weighed_ml'], '.2f')}</td><td>{d['received_ml']:.2f}</td>"
+            f"<td>{_fmt(None if d['target_ml'] is None else d['received_ml'] - d['target_ml'], '+.2f')}</td>"
+            f"<td>{d['spilled_ml']:.1f}</td></tr>" for d in dosed)
         body = [f"<h2>{html.escape(wf)} <small>({html.escape(run['run_id'])}, flask {html.escape(run['flask'])})"
                 f"</small></h2>",
                 f"<p>Status <b>{html.escape(run['status'])}</b>; {len(run['steps'])} steps; simulated robot time "
@@ -278,9 +309,13 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
             body.append("<table><tr><th>estimate</th><th>camera mL</th><th>inventory before mL</th>"
                         "<th>fused mL (± sd)</th><th>twin mL</th><th>camera error</th><th>fused error</th></tr>"
                         f"{est_rows}</table>")
+        if dose_rows:
+            body.append("<table><tr><th>added liquid</th><th>target mL</th><th>pours</th><th>weighed mL</th>"
+                        "<th>received (twin) mL</th><th>error mL</th><th>spilled mL</th></tr>"
+                        f"{dose_rows}</table>")
         if pour_rows:
-            body.append("<table><tr><th>pour</th><th>target mL</th><th>planned mL</th><th>received mL</th>"
-                        f"<th>error</th></tr>{pour_rows}</table>")
+            body.append("<table><tr><th>pour</th><th>aimed at mL</th><th>planned mL</th><th>weighed mL</th>"
+                        f"<th>received (twin) mL</th><th>error</th></tr>{pour_rows}</table>")
         for name, caption in figures:
             body.append(f"<figure><img src='{html.escape(name)}'><figcaption>{html.escape(caption)}</figcaption>"
                         "</figure>")

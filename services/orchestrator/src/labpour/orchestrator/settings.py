@@ -6,6 +6,8 @@ from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from labpour.core.settings import ServiceSettings
+from labpour.orchestrator.dosing import DosingRule
+from labpour.orchestrator.workflows import MAX_TOP_UPS
 
 
 class OrchestratorSettings(ServiceSettings):
@@ -39,4 +41,22 @@ class OrchestratorSettings(ServiceSettings):
     max_volume_disagreement_sigma: float = Field(
         4.0, gt=0, description="A camera estimate further than this many standard deviations from the believed "
                                "volume stops the run for the operator (a swapped bottle, a wrong record).")
+    pour_repeatability_fraction: float = Field(
+        0.15, ge=0, le=1, description="sd of what a pour delivers from one pour to the next, as a fraction of it, "
+                                      "added to the plan's own sd in the inventory's belief (the twin's per-pour "
+                                      "variations give 10–17 %, flask and media bottle; bench_pour_floor).")
+    # How an add-liquid module doses (labpour.orchestrator.dosing); the defaults are DosingRule's.
+    pour_top_ups: int = Field(DosingRule.top_ups, ge=0, le=MAX_TOP_UPS,
+                              description="Top-up pours after the first pour of an add-liquid module, each weighed "
+                                          "on the balance under the flask holder; 0: one open-loop pour to the target.")
+    pour_first_fraction: float = Field(DosingRule.first_fraction, gt=0, le=1,
+                                       description="With top-ups, the first pour aims at this fraction of the target.")
+    pour_tolerance_ml: float = Field(DosingRule.tolerance_ml, ge=0,
+                                     description="No top-up once the weighed volume is this close to the target.")
+    top_up_min_delivery: float = Field(DosingRule.min_delivery, gt=0, le=1,
+                                       description="Least share of its plan a top-up is assumed to deliver when "
+                                                   "the next top-up's aim is scaled by the share the one before "
+                                                   "delivered.")
+    balance_sd_g: float = Field(0.02, ge=0, description="Standard deviation of a net reading of the balance under "
+                                                        "the flask holder (tare and reading; 0.01 g class: 0.014 g).")
     engine: bool = Field(True, description="Run the step engine in this process (off: API only).")

@@ -15,6 +15,7 @@ import hashlib
 import hmac
 import json
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -30,10 +31,12 @@ from labpour.core.contracts.gateway import ExecuteRequest, Execution
 from labpour.core.contracts.orchestrator import WebhookPayload
 from labpour.core.contracts.planner import PlanPourRequest, PlanPourResponse
 from labpour.core.contracts.vision import AnalyzeCellsRequest, CameraIntrinsics, EstimateVolumeRequest
+from labpour.core.liquids import density_g_per_ml
 from labpour.orchestrator import inventory as inv
 from labpour.orchestrator import layout
 from labpour.orchestrator.belief import Belief, add_sd, fuse, sd_of_interval
-from labpour.orchestrator.engine import StepError, StepOutcome
+from labpour.orchestrator.dosing import DosingRule
+from labpour.orchestrator.engine import StepError, StepOutcome, skip
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.store import InventoryRow, RunRow, StepRow, Store, WebhookRow, new_id, utcnow
 from labpour.orchestrator.workflows import Step
@@ -113,8 +116,10 @@ class StepHandlers:
     # ---- resolution of arguments ----------------------------------------------------------------------
 
     def _prior(self, run_id: str) -> dict[str, dict[str, Any]]:
+        """Results of the run's finished steps by step id (a skipped step's result says ``skipped``)."""
         with self.store.read() as session:
-            rows = session.scalars(select(StepRow).where(StepRow.run_id == run_id, StepRow.status == "succeeded")
+            rows = session.scalars(select(StepRow).where(StepRow.run_id == run_id,
+                                                         StepRow.status.in_(("succeeded", "skipped")))
                                    .order_by(StepRow.idx))
             return {r.step_id: r.result for r in rows}
 
@@ -275,6 +280,8 @@ class StepHandlers:
 
     async def _do_pour(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
         prior = self._prior(run.id)
+        if prior.get(step.args["plan_from"], {}).get("skipped"):
+            return skip(f"nothing planned ({prior[step.args['plan_from']]['skipped']})")
         plan = prior.get(step.args["plan_from"], {}).get("plan")
         if plan is None:
             raise StepError(f"no plan from step {step.args['plan_from']}")
@@ -286,17 +293,69 @@ class StepHandlers:
             source = session.get(InventoryRow, self.resolve(run, step.args["source"]))
             source_sd = source.volume_sd_ml if source else 0.0
         execution = await self._execute(run, idx, key, build)
-        # What the inventory moves: the plan's prediction (a real cell measures nothing of the pour itself).
-        # The moved volume is as uncertain as the plan and as the source's volume: a pour to a fixed angle
-        # moves more from a fuller container.
+        # What the inventory moves: the plan's prediction (a weigh step after it replaces that by the
+        # balance's reading). The moved volume is as uncertain as the plan, as the pour's repeatability and as
+        # the source's volume: a pour to a fixed angle moves more from a fuller container.
+        poured = plan["predicted_received_ml"] + plan["predicted_spill_ml"]
+        repeat = self.settings.pour_repeatability_fraction
+        plan_sd = add_sd(plan["uncertainty"]["std_ml"], repeat * plan["predicted_received_ml"])
         return self._outcome(execution, {
-            "moved_sd_ml": round(add_sd(plan["uncertainty"]["std_ml"], source_sd), 3),
+            "moved_sd_ml": round(add_sd(plan_sd, source_sd), 3),
             "target_ml": plan["target_volume_ml"], "predicted_received_ml": plan["predicted_received_ml"],
-            "expected_poured_ml": round(plan["predicted_received_ml"] + plan["predicted_spill_ml"], 3),
+            "expected_poured_ml": round(poured, 3),
             "expected_received_ml": round(plan["predicted_received_ml"], 3),
-            "expected_sd_ml": round(plan["uncertainty"]["std_ml"], 3)})
+            "expected_sd_ml": round(add_sd(plan["uncertainty"]["std_ml"], repeat * poured), 3)})
+
+    async def _do_weigh(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
+        """Tare the balance under the flask holder, or weigh what the pour before delivered. The net mass,
+        by the poured liquid's density, is the volume the flask received since the tare: it replaces the
+        plan's prediction in the inventory (``workflows._weighed``)."""
+        a = step.args
+        prior = self._prior(run.id)
+        if a["operation"] == "weigh" and prior.get(a["pour_from"], {}).get("skipped"):
+            return skip("no pour to weigh")
+
+        def build() -> dict[str, Any]:
+            return {"kind": "device", "device": layout.BALANCE, "operation": a["operation"], "args": {}}
+        execution = await self._execute(run, idx, key, build)
+        reading = execution.result or {}
+        if not reading.get("stable") or reading.get("unit") != "g" or not isinstance(reading.get("net_g"), int | float):
+            raise StepError(f"balance {a['operation']}: no stable reading in grams ({reading})")
+        flask = self._item(self.resolve(run, a["object"]))
+        if a["operation"] == "tare":
+            return self._outcome(execution, {"device_result": reading, "measured_ml": 0.0,
+                                             "receiver_at_tare_ml": flask.volume_ml,
+                                             "receiver_sd_at_tare_ml": flask.volume_sd_ml})
+        source = self._item(self.resolve(run, a["source"]))
+        density = density_g_per_ml(source.contents)
+        measured = float(reading["net_g"]) / density
+        before = prior[a["weighed_from"]]["measured_ml"]
+        tare = prior[a["tare_from"]]
+        expected = prior[a["pour_from"]]["expected_received_ml"]
+        target = float(self.resolve(run, a["target_ml"]))
+        balance_sd = self.settings.balance_sd_g / density
+        return self._outcome(execution, {
+            "device_result": reading, "density_g_per_ml": density, "target_ml": target,
+            "measured_ml": round(measured, 3), "pour_measured_ml": round(measured - before, 3),
+            "planned_ml": expected, "correction_ml": round(measured - before - expected, 3),
+            "deficit_ml": round(target - measured, 3),
+            "receiver_sd_ml": round(math.hypot(tare["receiver_sd_at_tare_ml"] or 0.0, balance_sd), 3)})
 
     # ---- computing steps ------------------------------------------------------------------------------
+
+    def _aim(self, args: dict[str, Any], prior: dict[str, dict[str, Any]]) -> tuple[float | None, str]:
+        """What a dosing pour aims at and why, or (None, why it is skipped): ``labpour.orchestrator.dosing``
+        on what the balance weighed before."""
+        rule = DosingRule.from_settings(self.settings)
+        target = float(args["target_ml"])
+        top_up = int(args["top_up"])
+        if top_up == 0:
+            return rule.first_aim(target)
+        weighed = prior.get(args["weighed_from"], {})
+        if weighed.get("skipped") or "measured_ml" not in weighed:
+            return None, "the top-up before was not needed"
+        return rule.top_up_aim(target, top_up, weighed["measured_ml"], weighed["pour_measured_ml"],
+                               weighed["planned_ml"])
 
     def _save_image(self, run_id: str, name: str, data: bytes) -> str:
         folder = self.images_dir / run_id
@@ -402,8 +461,14 @@ class StepHandlers:
             raise StepError(f"no volume estimate from step {step.args['start_from']}")
         # The estimate set the belief; pours planned since have moved it.
         start = self._item(a["source"]).volume_ml
+        why = None
         if "split_of" in a:
             target = start / float(a["split_of"])
+        elif "top_up" in a:
+            aim, why = self._aim(a, self._prior(run.id))
+            if aim is None:
+                return skip(why)
+            target = aim
         else:
             target = float(a["target_ml"])
         request = PlanPourRequest(container=self._item(a["source"]).container,
@@ -414,7 +479,7 @@ class StepHandlers:
         except ServiceError as exc:
             raise _service_error(exc, "planner /plan-pour") from exc
         return StepOutcome(result={"start_volume_ml": round(request.start_volume_ml, 3),
-                                   "target_ml": round(request.target_volume_ml, 3),
+                                   "target_ml": round(request.target_volume_ml, 3), "aim": why,
                                    "planned_received_ml": plan.predicted_received_ml,
                                    "planned_spill_ml": plan.predicted_spill_ml,
                                    "stop_angle_deg": plan.stop_angle_deg,

@@ -10,8 +10,12 @@ Object roles used in arguments, conditions and effects:
 (e.g. ``@expected_poured_ml``), ``{role}`` inside a string to the object's name.
 
 Volumes in the inventory are beliefs (``labpour.orchestrator.belief``): a pour moves the volume its
-plan predicts and adds the plan's uncertainty; an estimate step fuses the camera with the belief.
+plan predicts and adds the plan's uncertainty; an estimate step fuses the camera with the belief; a
+weigh step replaces the flask's belief by what the balance under the flask holder measured.
 What the twin says was poured is recorded in the step's result for comparison, never applied.
+
+A step may be skipped (status ``skipped``, no effects) when its handler finds nothing to do: a
+top-up whose flask already holds its target, and the pour and weighing of that top-up.
 """
 
 from __future__ import annotations
@@ -57,7 +61,7 @@ OPERATORS: dict[str, Callable[[Any, Any], bool]] = {
 class Step:
     id: str
     module: str
-    kind: str  # move | device | analyze | estimate | plan | pour | dispense
+    kind: str  # move | device | capture | analyze | estimate | plan | pour | empty | weigh
     description: str
     args: dict[str, Any] = field(default_factory=dict)
     preconditions: tuple[Condition, ...] = ()
@@ -104,6 +108,14 @@ def _pour_planned(source: str, receiver: str) -> tuple[Effect, ...]:
             Effect(source, "volume_sd_ml", "rss", "@expected_sd_ml"),
             Effect(receiver, "volume_ml", "add", "@expected_received_ml"),
             Effect(receiver, "volume_sd_ml", "rss", "@moved_sd_ml"))
+
+
+def _weighed(source: str, receiver: str) -> tuple[Effect, ...]:
+    """The balance measured what the receiver got: its belief moves by the measured minus the planned volume,
+    with the balance's uncertainty; the source lost that difference too (its spill stays as planned)."""
+    return (Effect(receiver, "volume_ml", "add", "@correction_ml"),
+            Effect(receiver, "volume_sd_ml", "set", "@receiver_sd_ml"),
+            Effect(source, "volume_ml", "sub", "@correction_ml"))
 
 
 def _tip_all(source: str, receiver: str) -> tuple[Effect, ...]:
@@ -189,8 +201,43 @@ def remove_liquid(tag: str) -> list[Step]:
     ])
 
 
+MAX_TOP_UPS = 3  # top-up pours declared per add-liquid module; settings.pour_top_ups says how many may run
+
+
+def dose(bottle: str, target_param: str, m: str, tag: str) -> list[Step]:
+    """Pour ``target_param`` from the bottle into the flask on the balance: tare, a first pour that aims
+    below the target, then weighed top-ups until the balance reads the target (labpour.orchestrator.steps)."""
+    at_holder = (Condition("flask", "capped", "==", False), Condition("flask", "location", "==", layout.FLASK_HOLDER))
+    steps = [
+        Step(f"{m}{tag}.tare", m, "weigh", "Tare the balance under the flask holder",
+             {"operation": "tare", "object": _r("flask")}, at_holder),
+    ]
+    weighed_from = f"{m}{tag}.tare"
+    for i in range(MAX_TOP_UPS + 1):
+        part = "" if i == 0 else f".top-up-{i}"
+        what = f"Pour {target_param} from the {bottle} bottle into the flask" if i == 0 else \
+            f"Top up the flask to {target_param} from the {bottle} bottle (top-up {i})"
+        steps += [
+            Step(f"{m}{tag}{part}.plan", m, "plan",
+                 "Plan the pour about the liquid exit point (planner /plan-pour)" if i == 0 else
+                 f"Plan top-up {i} from the weighed volume, unless the flask holds its target",
+                 {"source": _r(bottle), "receiver": _r("flask"), "target_ml": target_param,
+                  "start_from": f"{m}{tag}.estimate", "weighed_from": weighed_from, "top_up": i}),
+            Step(f"{m}{tag}{part}.pour", m, "pour", what,
+                 {"source": _r(bottle), "receiver": _r("flask"), "plan_from": f"{m}{tag}{part}.plan"},
+                 at_holder, _pour_planned(bottle, "flask")),
+            Step(f"{m}{tag}{part}.weigh", m, "weigh", "Weigh what the flask received",
+                 {"operation": "weigh", "object": _r("flask"), "source": _r(bottle), "target_ml": target_param,
+                  "tare_from": f"{m}{tag}.tare", "pour_from": f"{m}{tag}{part}.pour", "weighed_from": weighed_from},
+                 effects=_weighed(bottle, "flask")),
+        ]
+        weighed_from = f"{m}{tag}{part}.weigh"
+    return steps
+
+
 def add_liquid(bottle: str, target_param: str, tag: str, heat: bool) -> list[Step]:
-    """(Heat,) decap the bottle, estimate its volume by camera, plan the pour, pour, recap, put back."""
+    """(Heat,) decap the bottle, estimate its volume by camera, dose into the flask on the balance (plan,
+    pour, weigh, top up), recap, put back."""
     m = "add-liquid"
     steps: list[Step] = []
     if heat:
@@ -210,13 +257,7 @@ def add_liquid(bottle: str, target_param: str, tag: str, heat: bool) -> list[Ste
              effects=(Effect(bottle, "capped", "set", False),)),
         Step(f"{m}{tag}.estimate", m, "estimate", f"Estimate the {bottle} bottle's volume from the camera",
              {"object": _r(bottle)}, effects=_believe_estimate(bottle)),
-        Step(f"{m}{tag}.plan", m, "plan", "Plan the pour about the liquid exit point (planner /plan-pour)",
-             {"source": _r(bottle), "receiver": _r("flask"), "target_ml": target_param,
-              "start_from": f"{m}{tag}.estimate"}),
-        Step(f"{m}{tag}.pour", m, "pour", f"Pour {target_param} from the {bottle} bottle into the flask",
-             {"source": _r(bottle), "receiver": _r("flask"), "plan_from": f"{m}{tag}.plan"},
-             (Condition("flask", "capped", "==", False), Condition("flask", "location", "==", layout.FLASK_HOLDER)),
-             _pour_planned(bottle, "flask")),
+        *dose(bottle, target_param, m, tag),
         Step(f"{m}{tag}.close", m, "device", f"Screw the cap back on the {bottle} bottle",
              {"device": layout.DECAPPER, "operation": "close", "object": _r(bottle)},
              effects=(Effect(bottle, "capped", "set", True),)),

@@ -17,6 +17,7 @@ import numpy as np
 import pinocchio as pin
 
 from labpour.core.contracts.gateway import DeviceJob, EmptyJob, PickPlaceJob, PourJob, ScriptJob
+from labpour.core.liquids import density_g_per_ml
 from labpour.gateway.cell import R_TOOL_CONTAINER, UP, Cell, CellError, CellObject
 from labpour.gateway.controller import ProgramRunner
 from labpour.gateway.kinematics import UR5eKinematics, pose_to_se3, se3_to_pose
@@ -40,6 +41,8 @@ class Devices:
     decapper_registers: dict[int, int] = field(default_factory=lambda: dict(RGI100_DEFAULTS))
     caps_parked: list[str] = field(default_factory=list)  # objects whose cap the decapper took off
     microscope_captures: int = 0
+    balance_tare_g: float = 0.0
+    balance_readings: int = 0
 
 
 OPERATIONS: dict[str, dict[str, dict[str, str]]] = {
@@ -49,6 +52,7 @@ OPERATIONS: dict[str, dict[str, dict[str, str]]] = {
                  "read_registers": {}},
     "trypsin_dispenser": {"dose": {"volume_ml": "number 1–10"}},
     "heater": {"set_temperature": {"celsius": "number 4–45"}, "wait": {"seconds": "number 0–3600"}},
+    "balance": {"tare": {}, "weigh": {}},
 }
 
 
@@ -121,6 +125,10 @@ class Twin:
                                   "operations": OPERATIONS["trypsin_dispenser"]},
             "heater": {"setpoint_c": d.heater_setpoint_c, "on_plate": on_heater, "tau_s": d.heater_tau_s,
                        "operations": OPERATIONS["heater"]},
+            "balance": {"under": self.cell.data["balance"]["under"], "on_pan": holder, "tare_g": d.balance_tare_g,
+                        "capacity_g": self.cell.data["balance"]["capacity_g"],
+                        "readability_g": self.cell.data["balance"]["readability_g"],
+                        "operations": OPERATIONS["balance"]},
         }
 
     def reset(self, seed: int | None = None, liquid_ml: dict[str, float] | None = None) -> None:
@@ -603,6 +611,8 @@ class Twin:
             parts = [p for p in obj.liquid.split(" + ") if p] if obj.liquid_ml - volume >= 0.5 else []
             obj.liquid = " + ".join([*parts, "trypsin"] if "trypsin" not in parts else parts)
             return {"object": name, "dosed_ml": volume, "reservoir_ml": d.trypsin_reservoir_ml}
+        if key in (("balance", "tare"), ("balance", "weigh")):
+            return self._balance(job.operation, seed)
         if key == ("heater", "set_temperature"):
             d.heater_setpoint_c = float(a["celsius"])
             return {"setpoint_c": d.heater_setpoint_c}
@@ -612,6 +622,42 @@ class Twin:
             name = self.cell.location_occupant("heater")
             return {"object": name, "temperature_c": None if name is None else self.cell.objects[name].temperature_c}
         raise CellError(f"unsupported operation {job.device}.{job.operation}", "body.job.operation", 422)
+
+    def _balance_load_g(self) -> tuple[float, str | None]:
+        """What lies on the pan, in grams: the holder and the container in it with its liquid."""
+        cfg = self.cell.data["balance"]
+        name = self.cell.location_occupant(cfg["under"])
+        load = float(cfg["holder_mass_g"])
+        if name is not None:
+            obj = self.cell.objects[name]
+            empty = cfg["empty_container_g"].get(obj.container_name)
+            if empty is None:
+                raise CellError(f"the balance has no empty mass for {obj.container_name} ({name})", "body.job")
+            load += float(empty) + obj.liquid_ml * density_g_per_ml(obj.liquid)
+        if load > float(cfg["capacity_g"]):
+            raise CellError(f"the balance is overloaded ({load:.0f} g > {cfg['capacity_g']:.0f} g)", "body.job")
+        return load, name
+
+    def _balance(self, operation: str, seed: int) -> dict[str, Any]:
+        """A stable reading (as a lab balance's "send stable weight"): wait until the pan has settled,
+        then read with the balance's repeatability, rounded to its readability. ``tare`` zeroes the net
+        reading at the current load."""
+        cfg = self.cell.data["balance"]
+        self.robot.idle(float(cfg["settle_s"]))
+        load, name = self._balance_load_g()
+        d = self.devices
+        d.balance_readings += 1
+        noise = float(np.random.default_rng([seed, d.balance_readings]).normal(0.0, float(cfg["repeatability_sd_g"])))
+        step = float(cfg["readability_g"])
+
+        def shown(grams: float) -> float:
+            return round(round(grams / step) * step, 6)
+
+        if operation == "tare":
+            d.balance_tare_g = load + noise
+            return {"on_pan": name, "net_g": 0.0, "gross_g": shown(load + noise), "unit": "g", "stable": True}
+        return {"on_pan": name, "net_g": shown(load + noise - d.balance_tare_g), "gross_g": shown(load + noise),
+                "unit": "g", "stable": True}
 
     def _decapper_register(self, register: int, value: int) -> dict[str, Any]:
         """RGI100 semantics: 256 = 1 initialises; 259 grips (1 closed … 1000 open; 220 reads 2 while

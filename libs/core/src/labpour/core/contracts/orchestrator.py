@@ -37,8 +37,10 @@ class StepResult(BaseModel):
     index: int
     id: str = Field(description="Step id within the workflow, e.g. 'add-media-1.pour'.")
     module: str = Field(description="Workflow module the step belongs to, e.g. 'add-liquid'.")
-    kind: str = Field(description="What the step does: move, device, camera, estimate, analyze, plan, pour.")
-    status: StepStatus
+    kind: str = Field(description="What the step does: move, device, capture, analyze, estimate, plan, pour, empty, "
+                                  "weigh (the balance under the flask holder).")
+    status: StepStatus = Field(description="'skipped': the step had nothing to do (a top-up pour whose flask "
+                                           "already holds its target), and changed nothing.")
     attempts: int = 0
     started_at: str | None = None
     finished_at: str | None = None
