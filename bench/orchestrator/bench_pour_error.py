@@ -14,9 +14,10 @@ new seed of its per-pour variations, and the orchestrator's inventory is synced 
 (``POST /inventory/sync``), as a person who puts new bottles in enters them. Between replacements the
 orchestrator knows the bottles only from its own record (planned pours) and the camera.
 
-Results: var/bench/orchestrator/pours.jsonl (one row per pour, resumable; ``--fresh`` starts over) and
-pours.md. Usage: ``python -m bench.orchestrator.bench_pour_error [--runs 20] [--wash-ml 30] [--media-ml 50]
-[--fresh]``
+Results: var/bench/orchestrator/<label>.jsonl (one row per dose, resumable; ``--fresh`` starts over) and
+<label>.md. The open-loop baseline beside it: ``LABPOUR_ORCHESTRATOR_POUR_TOP_UPS=0 python -m
+bench.orchestrator.bench_pour_error --label pours-open-loop``. Usage: ``python -m bench.orchestrator.bench_pour_error
+[--runs 20] [--wash-ml 30] [--media-ml 50] [--label pours] [--fresh]``
 """
 
 from __future__ import annotations
@@ -107,16 +108,17 @@ def main() -> None:
     parser.add_argument("--min-start", type=float, default=100.0)
     parser.add_argument("--full-ml", type=float, default=495.0,
                         help="volume of a new bottle (the planner's pool reaches 499 mL)")
+    parser.add_argument("--label", default="pours", help="name of the results files (and of the stack's folder)")
     parser.add_argument("--fresh", action="store_true")
     args = parser.parse_args()
-    results = OUT / "pours.jsonl"
+    results = OUT / f"{args.label}.jsonl"
     if args.fresh:
         results.unlink(missing_ok=True)
     parameters = {"wash_ml": args.wash_ml, "media_ml": args.media_ml}
     done = {r["i"] for r in load(results)}
     todo = [i for i in range(args.runs) if i not in done]
     if todo:
-        stack = start("pours")
+        stack = start(args.label)
         lims = Lims(stack)
         need = {"wash_bottle": args.min_start + args.wash_ml, "media_bottle": args.min_start + args.media_ml}
         def new_bottles(replaced: int) -> None:
@@ -150,7 +152,7 @@ def main() -> None:
         finally:
             stack.down()
     table = summary(load(results))
-    (OUT / "pours.md").write_text("# Pour error in the twin (workflow B through the orchestrator: camera and "
+    (OUT / f"{args.label}.md").write_text("# Pour error in the twin (workflow B through the orchestrator: camera and "
                                   "inventory → planner → pour)\n\n" + table + "\n")
     print(table)
 

@@ -206,7 +206,7 @@ MAX_TOP_UPS = 3  # top-up pours declared per add-liquid module; settings.pour_to
 
 def dose(bottle: str, target_param: str, m: str, tag: str) -> list[Step]:
     """Pour ``target_param`` from the bottle into the flask on the balance: tare, a first pour that aims
-    below the target, then weighed top-ups until the balance reads the target (labpour.orchestrator.steps)."""
+    below the target, then weighed top-ups until the balance reads the target (the aims: labpour.orchestrator.dosing)."""
     at_holder = (Condition("flask", "capped", "==", False), Condition("flask", "location", "==", layout.FLASK_HOLDER))
     steps = [
         Step(f"{m}{tag}.tare", m, "weigh", "Tare the balance under the flask holder",
@@ -229,7 +229,7 @@ def dose(bottle: str, target_param: str, m: str, tag: str) -> list[Step]:
             Step(f"{m}{tag}{part}.weigh", m, "weigh", "Weigh what the flask received",
                  {"operation": "weigh", "object": _r("flask"), "source": _r(bottle), "target_ml": target_param,
                   "tare_from": f"{m}{tag}.tare", "pour_from": f"{m}{tag}{part}.pour", "weighed_from": weighed_from},
-                 effects=_weighed(bottle, "flask")),
+                 (Condition("flask", "location", "==", layout.FLASK_HOLDER),), _weighed(bottle, "flask")),
         ]
         weighed_from = f"{m}{tag}{part}.weigh"
     return steps
