@@ -74,6 +74,9 @@ def test_a_dose_over_several_weighed_pours_is_one_row_against_its_target(tmp_pat
     assert dose["module"] == "add-liquid-media" and dose["target_ml"] == 50.0 and dose["pours"] == 2
     assert dose["weighed_ml"] == 49.37 and dose["first_planned_ml"] == 40.0
     assert abs(dose["received_ml"] - 49.4) < 1e-9 and abs(dose["spilled_ml"] - 0.4) < 1e-9
+    (tmp_path / "dosed").mkdir()
+    (tmp_path / "dosed" / "change-media-099-pour.png").write_bytes(PNG)  # left by an earlier report
     page = write_report([RunRecord(run=run, wall_s=3.0)], tmp_path / "dosed", "max").read_text()
+    assert not (tmp_path / "dosed" / "change-media-099-pour.png").exists()
     assert "<td>add-liquid-media</td><td>50.0</td><td>2</td><td>49.37</td><td>49.40</td><td>-0.60</td>" in page
     assert (tmp_path / "dosed" / "change-media-volumes.png").read_bytes().startswith(PNG)

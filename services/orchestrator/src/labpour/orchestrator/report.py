@@ -224,6 +224,8 @@ def _fmt(value: float | None, spec: str) -> str:
 
 def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob("*.png"):  # figures of an earlier report (other step numbers) would linger beside it
+        stale.unlink()
     sections: list[str] = []
     summary_rows: list[str] = []
     for record in records:
