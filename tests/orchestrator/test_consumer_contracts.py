@@ -99,6 +99,9 @@ def test_gateway_has_every_device_operation_location_and_object_the_workflows_na
                 assert op in devices[device]["operations"], (step.id, device, op)
                 for arg in devices[device]["operations"][op]:
                     assert arg in step.args.get("args", {}), (step.id, arg)
+            if step.kind == "weigh":  # the balance the dose reads, under the holder the flask stands in
+                assert step.args["operation"] in devices[layout.BALANCE]["operations"], step.id
+                assert devices[layout.BALANCE]["under"] == layout.FLASK_HOLDER
             if step.kind == "move":
                 for end in (step.args["from"], step.args["to"]):
                     if not end.startswith("@"):
