@@ -86,7 +86,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--clients", type=int, default=100)
     parser.add_argument("--seconds", type=float, default=20.0)
-    parser.add_argument("--runs", type=int, default=20, help="runs in the store (change-media has 31 steps)")
+    parser.add_argument("--runs", type=int, default=20, help="runs in the store (change-media has 53 steps)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as state_dir:
         proc, url = start_orchestrator(state_dir)
