@@ -26,7 +26,7 @@ import numpy as np
 from labpour.gateway.calibrate_pour import PoolPour, load_pool, replay, scene_of
 from labpour.gateway.pour import PourParameters
 from labpour.orchestrator.dosing import DosingRule
-from labpour.planner.planner import Planner
+from labpour.planner.planner import Plan, Planner
 from labpour.planner.pool import Pool, shipped_pool_dir
 
 RECEIVER = "Cell_Flask_160mL"
@@ -36,15 +36,21 @@ def received(pour: PoolPour, params: PourParameters, scene: tuple[float, float])
     return replay(pour, params, *scene).received_ml
 
 
+def planned_pour(planner: Planner, template: PoolPour, container: str, start: float, target: float) -> tuple[PoolPour, Plan]:
+    """The planner's plan (``surface``) from ``start`` to ``target``, and the pool pour in the template's scene
+    that follows it."""
+    plan = planner.plan(container, RECEIVER, start, target, None, "surface")
+    return replace(template, start_volume_ml=start, stop_angle_deg=plan.stop_angle_deg, hold_s=plan.hold_s,
+                   angular_speed_deg_s=plan.angular_speed_deg_s), plan
+
+
 def dosed(planner: Planner, template: PoolPour, scene: tuple[float, float], rule: DosingRule, container: str,
           start: float, target: float, rng: np.random.Generator) -> tuple[float, int]:
     """(received, pours) of one dose: each pour planned from the bottle's volume, replayed with a new draw of
     the per-pour variations, weighed exactly (the balance's 0.02 g is far below what matters here)."""
     def pour(volume: float, aim: float) -> tuple[float, float, float]:
-        plan = planner.plan(container, RECEIVER, volume, aim, None, "surface")
-        replayed = replay(replace(template, start_volume_ml=volume, stop_angle_deg=plan.stop_angle_deg,
-                                  hold_s=plan.hold_s, angular_speed_deg_s=plan.angular_speed_deg_s),
-                          PourParameters.randomised(rng, container), *scene)
+        following, plan = planned_pour(planner, template, container, volume, aim)
+        replayed = replay(following, PourParameters.randomised(rng, container), *scene)
         return replayed.received_ml, replayed.left_ml, plan.predicted_received_ml
 
     aim, _ = rule.first_aim(target)
@@ -93,9 +99,7 @@ def main() -> None:
     for target in (float(t) for t in args.targets.split(",")):
         nominal_errors, drawn_errors = [], []
         for start in (float(s) for s in args.starts.split(",")):
-            plan = planner.plan(args.container, RECEIVER, start, target, None, "surface")
-            pour = replace(template, start_volume_ml=start, stop_angle_deg=plan.stop_angle_deg, hold_s=plan.hold_s,
-                           angular_speed_deg_s=plan.angular_speed_deg_s)
+            pour, plan = planned_pour(planner, template, args.container, start, target)
             at_nominal = received(pour, nominal, scene)
             drawn = [received(pour, PourParameters.randomised(rng, args.container), scene) for _ in range(args.draws)]
             nominal_errors.append(at_nominal - target)

@@ -46,7 +46,8 @@ def doses(run: dict[str, Any]) -> list[dict[str, Any]]:
         result = step["result"]
         if step["kind"] == "pour":
             row["pours"] += 1
-            row["first_planned_ml"] = row["first_planned_ml"] if row["pours"] > 1 else result["predicted_received_ml"]
+            if row["pours"] == 1:
+                row["first_planned_ml"] = result["predicted_received_ml"]
             for key in ("received_ml", "poured_ml", "spilled_ml"):
                 row[key] += float(result.get(key) or 0.0)
         elif "measured_ml" in result and "target_ml" in result:
@@ -248,13 +249,13 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
                 if cam:
                     figures.append((cam, f"camera view of {name} ({step['id']})"))
         pours = []
-        plans = {s["id"]: s for s in run["steps"] if s["kind"] == "plan"}
+        by_id = {s["id"]: s for s in run["steps"]}
         for step in run["steps"]:
             if step["kind"] != "pour" or step["status"] != "succeeded":
                 continue
-            plan_step = plans.get(step["id"].rsplit(".", 1)[0] + ".plan")
-            plan = (plan_step or {}).get("result", {}).get("plan")
-            weighed = next((s for s in run["steps"] if s["id"] == step["id"].rsplit(".", 1)[0] + ".weigh"), None)
+            part = step["id"].rsplit(".", 1)[0]  # the pour's plan and weighing share its prefix
+            plan = by_id.get(part + ".plan", {}).get("result", {}).get("plan")
+            weighed = by_id.get(part + ".weigh")
             pours.append({"step": step["id"], "target_ml": step["result"]["target_ml"],
                           "planned_ml": step["result"]["predicted_received_ml"],
                           "weighed_ml": (weighed or {}).get("result", {}).get("pour_measured_ml"),

@@ -279,10 +279,10 @@ class StepHandlers:
         return self._outcome(execution, {"expected_poured_ml": round(moved[0], 3), "moved_sd_ml": round(moved[1], 3)})
 
     async def _do_pour(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
-        prior = self._prior(run.id)
-        if prior.get(step.args["plan_from"], {}).get("skipped"):
-            return skip(f"nothing planned ({prior[step.args['plan_from']]['skipped']})")
-        plan = prior.get(step.args["plan_from"], {}).get("plan")
+        planned = self._prior(run.id).get(step.args["plan_from"], {})
+        if planned.get("skipped"):
+            return skip(f"nothing planned ({planned['skipped']})")
+        plan = planned.get("plan")
         if plan is None:
             raise StepError(f"no plan from step {step.args['plan_from']}")
 
@@ -321,8 +321,8 @@ class StepHandlers:
         reading = execution.result or {}
         if not reading.get("stable") or reading.get("unit") != "g" or not isinstance(reading.get("net_g"), int | float):
             raise StepError(f"balance {a['operation']}: no stable reading in grams ({reading})")
-        flask = self._item(self.resolve(run, a["object"]))
         if a["operation"] == "tare":
+            flask = self._item(self.resolve(run, a["object"]))
             return self._outcome(execution, {"device_result": reading, "measured_ml": 0.0,
                                              "receiver_at_tare_ml": flask.volume_ml,
                                              "receiver_sd_at_tare_ml": flask.volume_sd_ml})
@@ -457,7 +457,8 @@ class StepHandlers:
 
     async def _do_plan(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
         a = self.resolve(run, step.args)
-        if step.args["start_from"] not in self._prior(run.id):
+        prior = self._prior(run.id)
+        if step.args["start_from"] not in prior:
             raise StepError(f"no volume estimate from step {step.args['start_from']}")
         # The estimate set the belief; pours planned since have moved it.
         start = self._item(a["source"]).volume_ml
@@ -465,7 +466,7 @@ class StepHandlers:
         if "split_of" in a:
             target = start / float(a["split_of"])
         elif "top_up" in a:
-            aim, why = self._aim(a, self._prior(run.id))
+            aim, why = self._aim(a, prior)
             if aim is None:
                 return skip(why)
             target = aim
