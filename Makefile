@@ -10,7 +10,7 @@ DISTS := libs/core libs/render services/pour-planner services/robot-gateway serv
 PIP_NOISE := { grep -v "^WARNING: Location 'file://" || true; }
 INSTALL_INPUTS := Makefile requirements-dev.txt $(wildcard libs/*/pyproject.toml) $(wildcard services/*/pyproject.toml)
 
-.PHONY: venv test test-all test-slow demo up down status bench lint clean vision-retrain planner-pool planner-report
+.PHONY: venv browser test test-all test-slow demo up down status bench lint clean vision-retrain planner-pool planner-report
 
 venv: $(STAMP)
 
@@ -22,14 +22,23 @@ $(STAMP): $(INSTALL_INPUTS)
 	@$(PY) -m pip install -q --disable-pip-version-check $(addprefix -e ,$(DISTS)) -r requirements-dev.txt 2>&1 | $(PIP_NOISE)
 	@touch $@
 
-test: venv
+# The console's browser test drives Debian's chromium (Playwright comes with requirements-dev.txt). Installed
+# here where it can be (root with apt-get, as in CI); elsewhere that test is skipped and says why.
+browser:
+	@if ! command -v chromium >/dev/null 2>&1 && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		echo "installing chromium for the console's browser test (apt-get)"; \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+			|| echo "chromium could not be installed: the console's browser test will be skipped"; \
+	fi
+
+test: venv browser
 	$(PY) -m pytest
 
 # Slow tests (marked `slow`) are left out of `make test`; this runs them too.
-test-all: venv
+test-all: venv browser
 	$(PY) -m pytest -m "slow or not slow"
 
-test-slow: venv
+test-slow: venv browser
 	$(PY) -m pytest -m slow
 
 demo: venv

@@ -40,6 +40,7 @@ from labpour.core.problems import ProblemError
 from labpour.orchestrator import __version__
 from labpour.orchestrator import inventory as inv
 from labpour.orchestrator.belief import entered_sd_ml
+from labpour.orchestrator.console import router as console_router
 from labpour.orchestrator.engine import Engine
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.steps import StepHandlers
@@ -524,7 +525,7 @@ def create_app(settings: OrchestratorSettings | None = None) -> FastAPI:
             session.execute(select(1))
         return None
 
-    return create_service_app(name=SERVICE_NAME, version=__version__, settings=settings, routers=[router],
+    return create_service_app(name=SERVICE_NAME, version=__version__, settings=settings, routers=[router, console_router],
                               lifespan=lifespan, readiness=[store_ready],
                               description="Cell-culture workflows for the LIMS: durable runs on one robot.")
 
