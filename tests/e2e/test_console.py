@@ -68,7 +68,7 @@ def events_of(cell: Cell, run_id: str) -> list[str]:
     return [line.removeprefix("event: ") for line in text.splitlines() if line.startswith("event: ")]
 
 
-def test_operator_starts_watches_answers_and_sees_change_media_finish(guarded_cell: Cell, chromium: Any) -> None:
+def test_operator_starts_watches_answers_and_sees_change_media_finish(chromium: Any, guarded_cell: Cell) -> None:
     cell = guarded_cell
     base = cell.stack.config.url("orchestrator")
     truth = cell.truth()["objects"]["media_bottle"]["liquid_ml"]

@@ -197,9 +197,8 @@ function renderRuns() {
   body.replaceChildren(...runs.map((r) => h("tr", {
     class: r.run_id === S.runId ? "selected" : "", dataset: {runId: r.run_id}, tabindex: "0",
     onclick: () => selectRun(r.run_id), onkeydown: (e) => { if (e.key === "Enter") selectRun(r.run_id); },
-  }, h("td", {}, badge(r.status)),
-  h("td", {}, r.workflow, h("div", {class: "sub"}, `${r.flask} · ${time(r.created_at)}`)),
-  h("td", {}, progress(r.progress_pct)))));
+  }, h("td", {}, r.workflow, h("div", {class: "sub"}, `${r.flask} · ${time(r.created_at)}`)),
+  h("td", {}, badge(r.status), h("div", {}, progress(r.progress_pct))))));
   $("#runs-empty").hidden = S.runs.length > 0;
 }
 
@@ -376,13 +375,14 @@ function renderRun() {
   $("#run-body").hidden = false;
   $("#run-title").replaceChildren(`${r.workflow} · ${r.flask} `, h("span", {class: "sub"}, r.run_id));
   $("#run-status").replaceChildren(badge(r.status));
+  const open = !TERMINAL.has(r.status);
   $("#run-facts").replaceChildren(
     fact("progress", progress(r.progress_pct)),
-    fact("current step", r.current_step || "–"),
-    fact("queue position", r.queue_position ?? "–"),
-    fact("remaining (est.)", r.estimated_remaining_s != null ? `${fmt(r.estimated_remaining_s)} s` : "–"),
+    ...(open ? [fact("current step", r.current_step || "–")] : []),
+    ...(r.queue_position != null ? [fact("queue position", r.queue_position)] : []),
+    ...(open ? [fact("remaining (est.)", r.estimated_remaining_s != null ? `${fmt(r.estimated_remaining_s)} s` : "–")] : []),
     fact("robot time", `${fmt(r.simulated_robot_s)} s`),
-    fact("started", time(r.started_at)), fact("finished", time(r.finished_at)),
+    fact("started", time(r.started_at)), ...(open ? [] : [fact("finished", time(r.finished_at))]),
     fact("parameters", Object.entries(r.parameters || {}).map(([k, v]) => `${k} ${v}`).join(", ") || "defaults", true));
   $("#run-reason").textContent = r.reason || "";
   $("#run-reason").hidden = !r.reason;
@@ -554,7 +554,7 @@ function renderImages(r) {
     const res = s.result || {};
     if (s.kind === "estimate" && s.status === "succeeded" && res.views && res.views.length) {
       cards.push(h("figure", {class: "card estimate", dataset: {step: s.id}},
-        h("img", {src: res.views[0].image, alt: `camera view of ${res.object}`, loading: "lazy", width: "240"}),
+        h("img", {src: res.views[0].image, alt: `camera view of ${res.object}`, width: "96"}),
         h("figcaption", {}, h("strong", {}, res.object),
           h("table", {class: "kv"}, h("tbody", {},
             h("tr", {}, h("th", {}, "camera"), h("td", {}, `${ml(res.camera_volume_ml, 0)} ± ${fmt(res.camera_sd_ml, 0)}`)),
@@ -565,7 +565,7 @@ function renderImages(r) {
     }
     if (s.kind === "analyze" && s.status === "succeeded" && res.image) {
       cards.push(h("figure", {class: "card", dataset: {step: s.id}},
-        h("img", {src: res.image, alt: "microscope image", loading: "lazy", width: "240"}),
+        h("img", {src: res.image, alt: "microscope image", width: "96"}),
         h("figcaption", {}, h("strong", {}, "microscope"), ` confluence ${fmt(res.confluence_pct)} %, ${res.cell_count ?? "–"} cells`)));
     }
   }
