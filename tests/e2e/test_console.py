@@ -19,6 +19,7 @@ from .browser import SCREENSHOTS, chromium_fixture, machine_note  # noqa: F401  
 from .conftest import TERMINAL, Cell, start_stopped
 from .test_resilience import kill
 from .test_volume_disagreement import SETTING as DISAGREEMENT_SETTING
+from .test_workflows import assert_each_action_once
 
 TOKEN = "console-operator-token"
 AUTH_SETTING = "LABPOUR_ORCHESTRATOR_AUTH_TOKENS"
@@ -167,6 +168,51 @@ def test_operator_starts_watches_answers_and_sees_change_media_finish(chromium: 
         shot(page, "05-tablet")
     finally:
         context.close()
+
+
+def signed_in(chromium: Any, url: str, viewport: dict[str, int] = DESKTOP) -> tuple[Any, Any]:
+    context = chromium.new_context(viewport=viewport)
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    page.goto(url)
+    page.fill("#token", TOKEN)
+    page.click("#login-form button")
+    page.wait_for_selector("#app", state="visible")
+    return context, page
+
+
+def test_a_run_stopped_by_a_protective_stop_resumes_from_the_page_once_the_arm_is_released(
+        chromium: Any, guarded_cell: Cell) -> None:
+    cell = guarded_cell
+    base = cell.stack.config.url("orchestrator")
+    # Something tripped the arm's safety before the run: the gateway refuses to move until it is released.
+    stopped = cell.gateway.post("/stop")
+    assert stopped.status_code == 200 and stopped.json()["safety_mode"] == "PROTECTIVE_STOP"
+    run_id = cell.start("analyze-growth")
+    context, page = signed_in(chromium, f"{base}/console#run={run_id}")
+    try:
+        page.wait_for_selector("#safety:has-text('PROTECTIVE_STOP')")
+        page.wait_for_selector("#answer[data-answer=protective-stop]", state="visible", timeout=POLL_MS)
+        resume = page.locator("#answer-resume")
+        assert resume.is_disabled()
+        page.check("#answer-checked")
+        # Checked, but the arm is still stopped: the page will not resume into a protective stop.
+        page.wait_for_selector("#resume-why:has-text('PROTECTIVE_STOP')")
+        assert resume.is_disabled()
+        shot(page, "06-protective-stop")
+        released = cell.gateway.post("/unlock")  # the person releases the stop at the robot
+        assert released.status_code == 200 and released.json()["safety_mode"] == "NORMAL"
+        page.wait_for_selector("#answer-resume:enabled")
+        page.dblclick("#answer-resume")
+        page.wait_for_selector("#run-status [data-status=finishedSuccessfully]", timeout=POLL_MS)
+        run = cell.wait(run_id, TERMINAL)
+        assert run["status"] == "finishedSuccessfully", run["reason"]
+        events = events_of(cell, run_id)
+        assert events.count("run.waitingForOperator") == 1 and events.count("run.resumedByOperator") == 1
+        assert_each_action_once(cell, run)
+    finally:
+        context.close()
+        cell.gateway.post("/unlock")
 
 
 def answer_until(page: Any, wanted: str, tries: int = 3) -> None:

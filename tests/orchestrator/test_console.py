@@ -92,7 +92,10 @@ REASONS = [
     ("step add-liquid-wash.estimate failed: volume estimate of wash_bottle not confident after 2 views (no vessel "
      "found)", "low-confidence", "wash_bottle"),
     ("step take-from-incubator.pick failed: execution exe_1 aborted: protective stop: requested by POST /stop",
-     "robot-stopped", None),
+     "protective-stop", None),
+    ("step take-from-incubator.open-door failed: gateway device job: 409 protective stop: requested by POST /stop: "
+     "POST /unlock first", "protective-stop", None),
+    ("step take-from-incubator.pick failed: execution exe_5 aborted: gateway restarted", "robot-stopped", None),
     ("step decap-flask.open failed: execution exe_2 failed: gripper lost the cap", "robot-stopped", None),
     ("step decap-flask.place failed: execution exe_3 still running after 600 s", "robot-timeout", None),
     ("step take-from-incubator.pick failed: gateway pick_place job: 409 location flask_holder is occupied",

@@ -44,10 +44,17 @@ OPERATOR_ANSWERS: tuple[OperatorAnswer, ...] = (
         "then resume: the views are taken again. Correct the record first if it is wrong.",
         ("resume", "correct-inventory", "abort"), object_group=1),
     OperatorAnswer(
+        "protective-stop", r"protective stop",
+        "The arm is in a protective stop",
+        "Look at the cell and clear what stopped the arm. Release the protective stop at the robot (teach pendant; "
+        "on the twin, the gateway's POST /unlock) and put what the arm held where the inventory says, correcting "
+        "the record if needed. Resume sends the step again (under a new key if the action had started); abort ends "
+        "the run.",
+        ("resume-checked", "correct-inventory", "abort")),
+    OperatorAnswer(
         "robot-stopped", r"execution \S+ (aborted|failed): ",
-        "A robot action stopped part-way (protective stop, gateway restart, controller error)",
-        "Look at the cell. Release the protective stop at the robot (teach pendant; on the twin, the gateway's "
-        "POST /unlock) and put what the arm held where the inventory says, correcting the record if needed. "
+        "A robot action stopped part-way (gateway restart, controller error)",
+        "Look at the cell: put what the arm held where the inventory says, correcting the record if needed. "
         "Resume sends the action again under a new key; abort ends the run.",
         ("resume-checked", "correct-inventory", "abort")),
     OperatorAnswer(

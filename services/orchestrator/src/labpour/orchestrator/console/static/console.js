@@ -149,12 +149,13 @@ async function enter() {
   $("#login").hidden = true;
   $("#app").hidden = false;
   $("#sign-out").hidden = !S.token;
-  const selected = runFromHash();
-  const firstRun = selected ? selectRun(selected) : Promise.resolve();
+  const cell = Promise.all([loadInventory(), loadRuns(), loadCell()]);
+  // The answers come first: a waiting run is drawn with its answer.
   const [workflows, answers] = await Promise.all([api("GET", "/workflows"), api("GET", "/console/answers")]);
   if (workflows.ok) S.workflows = workflows.data.workflows;
   if (answers.ok) S.answers = answers.data.answers;
-  await Promise.all([loadInventory(), loadRuns(), loadCell(), firstRun]);
+  const selected = runFromHash();
+  await Promise.all([cell, selected ? selectRun(selected) : null]);
   renderStartForm();
   stopPolling();
   S.timers.push(setInterval(loadRuns, POLL_MS.runs), setInterval(loadInventory, POLL_MS.inventory),
@@ -586,7 +587,10 @@ function renderPours(r) {
     const why = skipped ? (p.skipped || (pour.result || {}).skipped || "") : (p.aim || "");
     const dash = "–";
     rows.push(h("tr", {dataset: {step: pour.id, status: pour.status}, title: why},
-      h("td", {}, h("span", {class: "dose"}, base.replace(/^add-liquid-/, "")), " ", badge(pour.status),
+      h("td", {}, plan && plan.status === "succeeded"
+        ? h("a", {class: "dose", href: `/runs/${encodeURIComponent(r.run_id)}/steps/${plan.index}/plan`, target: "_blank",
+          title: "the full plan (trajectory included)"}, base.replace(/^add-liquid-/, ""))
+        : h("span", {class: "dose"}, base.replace(/^add-liquid-/, "")), " ", badge(pour.status),
         why ? h("div", {class: "sub"}, why) : null),
       h("td", {class: "num"}, skipped ? dash : ml(p.start_volume_ml, 0)),
       h("td", {class: "num"}, skipped ? dash : ml(p.target_ml)),
