@@ -127,6 +127,8 @@ def test_operator_starts_watches_answers_and_sees_change_media_finish(chromium: 
         answer_until(page, "volume-disagreement")
         assert cell.run(run_id)["status"] == "waitingForOperator"
         assert "media_bottle" in page.inner_text("#answer")
+        # What the camera saw at the step that stopped the run, beside the answer.
+        page.wait_for_function("[...document.querySelectorAll('#answer-images img')].some(i => i.complete && i.naturalWidth > 0)")
         page.wait_for_selector("#events :text('run.waitingForOperator')")
         shot(page, "03-waiting")
         page.fill("#answer-volume", f"{truth:.1f}")

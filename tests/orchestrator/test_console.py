@@ -68,11 +68,18 @@ def test_the_arm_state_with_the_gateway_down_is_503_problem(client: TestClient) 
     assert "gateway" in reply.json()["detail"].lower()
 
 
+def test_images_of_an_unknown_run_are_404_problem(client: TestClient) -> None:
+    reply = client.get("/console/runs/run_missing/images")
+    assert reply.status_code == 404 and reply.headers["content-type"].startswith(PROBLEM)
+    assert reply.json()["errors"][0]["field"] == "path.run_id"
+
+
 def test_reasons_of_real_waiting_runs_get_their_answers(client: TestClient) -> None:
     stock_cell(client)
     run_id = client.post("/runs", json={"workflow": "analyze-growth"}).json()["run_id"]
     reason = wait_status(client, run_id, {"waitingForOperator"})["reason"]
     assert answer_for(reason)[0].id == "service-unavailable", reason
+    assert client.get(f"/console/runs/{run_id}/images").json() == {"images": []}  # no step took one
     client.post(f"/runs/{run_id}/abort")
     for i in range(2, 7):  # the empty flasks leave the storage
         assert client.patch(f"/inventory/flask_{i}", json={"location": f"shelf_{i}"}).status_code == 200

@@ -7,12 +7,15 @@ API does not. The router adds only what the page cannot get there:
 - ``GET /console`` and ``GET /console/static/{name}``: the page and its files;
 - ``GET /console/answers``: what an operator can answer to each ``waitingForOperator`` reason (``answers.py``);
 - ``GET /console/cell``: the arm's state and safety status, read from the robot gateway (read-only);
+- ``GET /console/runs/{run_id}/images``: the images a run recorded, by step, including those of a step that
+  failed (a camera view that disagreed with the record has no step result to name it);
 - ``POST /console/session``: 204 when the bearer token is accepted (the kit's auth guards it as any write),
   so the page can ask for a token before it shows anything.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +26,7 @@ from labpour.core.clients import ServiceError
 from labpour.core.clients import gateway as gw
 from labpour.core.problems import ProblemError
 from labpour.orchestrator.console.answers import OPERATOR_ANSWERS, answer_for
+from labpour.orchestrator.store import RunRow
 
 STATIC_DIR = Path(__file__).parent / "static"
 STATIC_FILES = {"console.js": "text/javascript", "console.css": "text/css"}
@@ -62,6 +66,27 @@ async def console_cell(request: Request) -> dict[str, Any]:
     robot = state.get("robot", {}) if isinstance(state, dict) else {}
     return {"robot": {k: robot.get(k) for k in ROBOT_FIELDS}, "simulated_s": state.get("simulated_s"),
             "backend": state.get("backend", "twin")}
+
+
+# The step handlers name a run's images after the step that took them: "<index, 3 digits>-<what>.png".
+IMAGE_NAME = re.compile(r"^(\d{3})-([\w.-]+)\.png$")
+
+
+@router.get("/console/runs/{run_id}/images", summary="The images a run recorded, by step (failed steps' included)")
+def console_run_images(run_id: str, request: Request) -> dict[str, Any]:
+    store, handlers = request.app.state.store, request.app.state.handlers
+    with store.read() as session:
+        if session.get(RunRow, run_id) is None:
+            raise ProblemError(404, f"No run {run_id}", field="path.run_id")
+    folder = handlers.images_dir / run_id
+    names = sorted(p.name for p in folder.glob("*.png")) if folder.is_dir() else []
+    images = []
+    for name in names:
+        match = IMAGE_NAME.match(name)
+        if match:
+            images.append({"step_index": int(match.group(1)), "what": match.group(2),
+                           "url": f"/runs/{run_id}/images/{name}"})
+    return {"images": images}
 
 
 @router.post("/console/session", status_code=204, response_class=Response,

@@ -149,17 +149,29 @@ async function enter() {
   $("#login").hidden = true;
   $("#app").hidden = false;
   $("#sign-out").hidden = !S.token;
-  const cell = Promise.all([loadInventory(), loadRuns(), loadCell()]);
-  // The answers come first: a waiting run is drawn with its answer.
+  // A run opened by its link is fetched at once and drawn as soon as the answers are there (a waiting run is
+  // drawn with its answer); the lists and the cell follow.
+  const selected = runFromHash();
+  const first = selected ? api("GET", `/runs/${encodeURIComponent(selected)}`) : null;
   const [workflows, answers] = await Promise.all([api("GET", "/workflows"), api("GET", "/console/answers")]);
   if (workflows.ok) S.workflows = workflows.data.workflows;
   if (answers.ok) S.answers = answers.data.answers;
-  const selected = runFromHash();
-  await Promise.all([cell, selected ? selectRun(selected) : null]);
+  if (selected) await selectRun(selected, first);
+  await Promise.all([loadInventory(), loadRuns(), loadCell()]);
   renderStartForm();
   stopPolling();
-  S.timers.push(setInterval(loadRuns, POLL_MS.runs), setInterval(loadInventory, POLL_MS.inventory),
-    setInterval(loadCell, POLL_MS.cell));
+  S.timers.push(setInterval(once(loadRuns), POLL_MS.runs), setInterval(once(loadInventory), POLL_MS.inventory),
+    setInterval(once(loadCell), POLL_MS.cell));
+}
+
+// A poll that is still waiting for its answer is not sent again (a slow gateway must not pile requests up).
+function once(load) {
+  let busy = false;
+  return async () => {
+    if (busy) return;
+    busy = true;
+    try { await load(); } finally { busy = false; }
+  };
 }
 
 async function loadRuns() {
@@ -301,7 +313,7 @@ function runFromHash() {
   return m ? decodeURIComponent(m[1]) : null;
 }
 
-async function selectRun(runId) {
+async function selectRun(runId, fetched) {
   if (S.runId !== runId) {
     closeStream();
     S.runId = runId;
@@ -312,14 +324,14 @@ async function selectRun(runId) {
     history.replaceState(null, "", `#run=${encodeURIComponent(runId)}`);
     renderRuns();
   }
-  await refreshRun();
+  await refreshRun(fetched);
   if (S.run && !TERMINAL.has(S.run.status)) openStream(runId);
 }
 
-async function refreshRun() {
+async function refreshRun(fetched) {
   const runId = S.runId;
   if (!runId) return;
-  const reply = await api("GET", `/runs/${encodeURIComponent(runId)}`);
+  const reply = await (fetched || api("GET", `/runs/${encodeURIComponent(runId)}`));
   if (runId !== S.runId) return;
   if (!reply.ok) { $("#run-title").textContent = problemText(reply); return; }
   S.run = reply.data;
@@ -437,12 +449,27 @@ function renderAnswer(r) {
   box.dataset.answer = answer.id;
   box.append(h("h3", {}, answer.title), h("p", {class: "guidance"}, answer.guidance));
   const note = h("input", {type: "text", id: "answer-note", placeholder: "note for the run's log (optional)", maxlength: "2000"});
+  if (answer.id === "volume-disagreement" || answer.id === "low-confidence") box.append(stepImages(r));
   for (const action of answer.actions) {
     const widget = ANSWER_WIDGETS[action];
     if (widget) box.append(widget(r, object, note, message));
   }
   box.append(h("label", {class: "field wide"}, h("span", {}, "note"), note), message);
   updateResumeChecks();
+}
+
+// The camera views of the step that stopped the run: a failed step has no result that names them.
+function stepImages(r) {
+  const box = h("div", {class: "cards", id: "answer-images"});
+  const step = r.steps.find((s) => s.id === r.current_step);
+  if (!step) return box;
+  api("GET", `/console/runs/${encodeURIComponent(r.run_id)}/images`).then((reply) => {
+    if (!reply.ok) return;
+    const views = reply.data.images.filter((i) => i.step_index === step.index && /^camera-\d+$/.test(i.what));
+    box.replaceChildren(...views.map((i) => h("figure", {class: "card"},
+      h("img", {src: i.url, alt: `camera ${i.what}`, width: "96"}), h("figcaption", {}, `what the camera saw (${i.what})`))));
+  });
+  return box;
 }
 
 async function resume(r, note, message) {
