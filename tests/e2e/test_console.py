@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import os
 import statistics
 from collections.abc import Iterator
 from typing import Any
@@ -161,7 +162,7 @@ def test_operator_starts_watches_answers_and_sees_change_media_finish(chromium: 
         shot(page, "04-finished")
         page.screenshot(path=str(SCREENSHOTS / "04-finished-full.png"), full_page=True)
 
-        timings = first_paint_of_run(page, f"{base}/console#run={run_id}")
+        timings = first_paint_of_run(page, f"{base}/console#run={run_id}", f"{base}/health")
         report_timing(run_id, steps, timings)
 
         page.set_viewport_size(TABLET)
@@ -232,33 +233,40 @@ def answer_until(page: Any, wanted: str, tries: int = 3) -> None:
     raise AssertionError(f"the run did not wait with {wanted}")
 
 
-def first_paint_of_run(page: Any, url: str, loads: int = 5) -> list[dict[str, float]]:
+def first_paint_of_run(page: Any, url: str, baseline_url: str, loads: int = 5) -> list[dict[str, float]]:
     """Reload the page on a finished run: ms from navigation start to the first contentful paint and to the
-    frame after the run's timeline was drawn (the console's own ``performance.mark``)."""
+    frame after the run's timeline was drawn (the console's own ``performance.mark``); beside each, the first
+    contentful paint of the orchestrator's ``/health`` (a few bytes of JSON) as the machine's baseline."""
     timings = []
     for _ in range(loads):
         page.goto("about:blank")
+        page.goto(baseline_url)
+        page.wait_for_function("performance.getEntriesByName('first-contentful-paint').length > 0")
+        baseline = page.evaluate("performance.getEntriesByName('first-contentful-paint')[0].startTime")
+        page.goto("about:blank")
         page.goto(url)
         page.wait_for_function("performance.getEntriesByName('console:run-painted').length > 0")
-        timings.append(page.evaluate("""() => ({
+        timing = page.evaluate("""() => ({
             fcp: (performance.getEntriesByName('first-contentful-paint')[0] || {}).startTime ?? null,
             run_rendered: performance.getEntriesByName('console:run-rendered')[0].startTime,
             run_painted: performance.getEntriesByName('console:run-painted')[0].startTime,
-            dom_content_loaded: performance.getEntriesByType('navigation')[0].domContentLoadedEventEnd})"""))
+            dom_content_loaded: performance.getEntriesByType('navigation')[0].domContentLoadedEventEnd})""")
+        timings.append({**timing, "baseline_health_fcp": baseline})
     return timings
 
 
 def report_timing(run_id: str, steps: int, timings: list[dict[str, float]]) -> None:
     painted = statistics.median(t["run_painted"] for t in timings)
     fcp = statistics.median(t["fcp"] for t in timings if t["fcp"] is not None)
+    baseline = statistics.median(t["baseline_health_fcp"] for t in timings)
     each = ", ".join(f"{t['run_painted']:.0f}" for t in timings)
     line = (f"console: a finished run of {steps} steps, {len(timings)} loads in chromium: first contentful paint "
-            f"{fcp:.0f} ms (median), run timeline painted {painted:.0f} ms (median; "
-            f"{each} ms)")
+            f"{fcp:.0f} ms, run timeline painted {painted:.0f} ms (medians; each {each} ms); baseline /health first "
+            f"paint {baseline:.0f} ms: run painted = {painted / baseline:.1f} x the baseline")
     print(line)
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     record = {"date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "machine": machine_note(),
-              "run_id": run_id, "steps": steps, "loads": timings, "median_fcp_ms": fcp,
-              "median_run_painted_ms": painted}
+              "load_average": os.getloadavg()[0], "run_id": run_id, "steps": steps, "loads": timings,
+              "median_fcp_ms": fcp, "median_run_painted_ms": painted, "median_baseline_health_fcp_ms": baseline}
     with (SCREENSHOTS / "first-paint.jsonl").open("a") as out:
         out.write(json.dumps(record) + "\n")
