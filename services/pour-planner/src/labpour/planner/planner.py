@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize
 
 from labpour.planner.pool import Pool, PoolSlice
+from labpour.planner.simplex import minimize_bounded
 from labpour.planner.surface import Box, MonotoneSurface, ResidualCorrection, StaticPour
 
 FloatArray = NDArray[np.float64]
@@ -85,6 +85,17 @@ class PairModel:
         recv_fit, _ = self._corrected(x, surfaces + self.correction.leave_one_out())
         self.residual = sl.received_ml - recv_fit
         self.speed = float(np.median(sl.speed_deg_s))
+        # Fixed for the pair, kept for every plan: the planning grid and the correction's kernel factor in its holds,
+        # and the pool in the unit cube (for the neighbourhood).
+        self.unit_inputs = self.box.unit(x)
+        self.angle_axis = np.linspace(float(self.box.low[1]), float(self.box.high[1]), GRID_ANGLES)
+        self.hold_axis = np.linspace(float(self.box.low[2]), float(self.box.high[2]), GRID_HOLDS)
+        self.grid_angles, self.grid_holds = (g.ravel() for g in np.meshgrid(self.angle_axis, self.hold_axis,
+                                                                              indexing="ij"))
+        self.grid_hold_weights = self.correction.hold_weights(self.hold_axis)
+        # the two surfaces share their features when they share their hinges (the hinges are the same quantiles of
+        # the pool's volume above the lip, kept or dropped by each surface's cross-validation)
+        self.shared_features = np.array_equal(self.poured.excess_knots, self.spill.excess_knots)
 
     @property
     def plannable(self) -> bool:
@@ -113,20 +124,26 @@ class PairModel:
         x = np.column_stack([np.full(np.size(angle), start), np.ravel(angle), np.ravel(hold)])
         return self.predict_rows(x)
 
+    def section(self, start: float) -> StartSection:
+        """Everything a plan from ``start`` evaluates, fixed for that start volume."""
+        return StartSection(self, start)
+
     def planning_grid(self, start: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box."""
-        angle_axis = np.linspace(float(self.box.low[1]), float(self.box.high[1]), GRID_ANGLES)
-        hold_axis = np.linspace(float(self.box.low[2]), float(self.box.high[2]), GRID_HOLDS)
-        angles, holds = (g.ravel() for g in np.meshgrid(angle_axis, hold_axis, indexing="ij"))
-        x = np.column_stack([np.full(angles.size, start), angles, holds])
-        recv, spill = self._corrected(x, self._surfaces(x) + self.correction.on_grid(start, angle_axis, hold_axis))
-        return angles, holds, recv, spill
+        features = self.poured.grid_features(start, self.angle_axis, self.hold_axis)
+        spill_features = features if self.shared_features else self.spill.grid_features(start, self.angle_axis,
+                                                                                          self.hold_axis)
+        surfaces = np.column_stack([self.poured.of_features(features), self.spill.of_features(spill_features)])
+        x = np.column_stack([np.full(len(surfaces), start), self.grid_angles, self.grid_holds])
+        correction = self.correction.on_grid(start, self.angle_axis, self.hold_axis, self.grid_hold_weights)
+        recv, spill = self._corrected(x, surfaces + correction)
+        return self.grid_angles, self.grid_holds, recv, spill
 
     def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float, int]:
         """(count, residual std, distance of the nearest, pool row of the nearest) of the pool pours nearest to
         a plan, in the unit cube of the covered ranges."""
         u = self.box.unit(np.array([start, angle, hold]))[0]
-        d = np.linalg.norm(self.box.unit(self.sl.inputs) - u, axis=1)
+        d = np.linalg.norm(self.unit_inputs - u, axis=1)
         k = min(NEIGHBOURS, len(d))
         idx = np.argsort(d)[:k]
         std = float(np.sqrt(np.mean(self.residual[idx] ** 2)))
@@ -199,17 +216,20 @@ class PairModel:
         best = int(np.argmin(np.where(feasible, cost, np.inf)))
         a0, h0 = float(angles[best]), float(holds[best])
 
-        def objective(p: FloatArray) -> float:
-            r, s = self.predict(start, np.array([p[0]]), np.array([p[1]]))
-            pen = 0.0 if max_spill is None else max(0.0, float(s[0]) - max_spill) * 100.0
-            return float(abs(r[0] - target) + SPILL_WEIGHT * s[0] + pen)
+        section = self.section(start)
 
-        res = minimize(objective, np.array([a0, h0]), method="Nelder-Mead",
-                       bounds=[(a_lo, a_hi), (h_lo, h_hi)], options={"xatol": 1e-3, "fatol": 1e-4})
-        a1, h1 = (float(res.x[0]), float(res.x[1])) if res.fun <= objective(np.array([a0, h0])) else (a0, h0)
-        r1, s1 = self.predict(start, np.array([a1]), np.array([h1]))
-        return self._finish("surface", start, target, a1, h1, float(r1[0]), float(s1[0]),
-                            float(abs(r1[0] - target) + SPILL_WEIGHT * s1[0]), start, None)
+        def objective(angle: float, hold: float) -> float:
+            r, s = section.at(angle, hold)
+            pen = 0.0 if max_spill is None else max(0.0, s - max_spill) * 100.0
+            return abs(r - target) + SPILL_WEIGHT * s + pen
+
+        (a1, h1), best_cost = minimize_bounded(objective, (a0, h0), ((a_lo, a_hi), (h_lo, h_hi)), xatol=1e-3,
+                                               fatol=1e-4)
+        if best_cost > objective(a0, h0):
+            a1, h1 = a0, h0
+        r1, s1 = section.at(a1, h1)
+        return self._finish("surface", start, target, a1, h1, r1, s1, abs(r1 - target) + SPILL_WEIGHT * s1, start,
+                            None)
 
     def grid_costs(self, start: float, targets: FloatArray) -> FloatArray:
         """Least surface cost for many targets from one start volume, on the planning grid (no refinement)."""
@@ -236,6 +256,29 @@ class PairModel:
         if abs(sl.start_ml[i] - start) > max(5.0, 0.05 * start):
             plan.warnings.append(f"the chosen simulation started with {sl.start_ml[i]:.1f} mL, not {start:g} mL")
         return plan
+
+
+class StartSection:
+    """A pair's prediction of single plans from one start volume, as ``PairModel.predict`` makes it, number for
+    number, without its arrays: the refinement evaluates about a hundred plans from the same start."""
+
+    def __init__(self, model: PairModel, start: float) -> None:
+        self.model = model
+        self.start = start
+        self.correction_at = model.correction.at_start(start)
+
+    def at(self, angle: float, hold: float) -> tuple[float, float]:
+        """(received, spilled) mL of one plan."""
+        m = self.model
+        features = m.poured.row_features(self.start, angle, hold)
+        spill_features = features if m.shared_features else m.spill.row_features(self.start, angle, hold)
+        correction = self.correction_at(angle, hold)[0]
+        poured = float(m.poured.of_features(features)[0]) + float(correction[0])
+        spill = float(m.spill.of_features(spill_features)[0]) + float(correction[1])
+        # PairModel._corrected, on one row
+        poured = min(max(poured, 0.0), self.start)
+        spill = min(max(spill, m.min_spill_share * poured), poured)
+        return poured - spill, spill
 
 
 class Planner:

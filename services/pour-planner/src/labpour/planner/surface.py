@@ -9,7 +9,9 @@ is fitted the same way (a larger, longer or steeper pour never spills less, with
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,11 @@ CORRECTION_FADE_WEIGHT = 1e-3
 
 def _ramps(u: FloatArray, k: int = KNOTS) -> FloatArray:
     return np.column_stack([np.clip((u - j / k) * k, 0.0, 1.0) for j in range(k)])
+
+
+def _ramps_at(u: float, k: int = KNOTS) -> list[float]:
+    """``_ramps`` of one value, in plain floats."""
+    return [min(max((u - j / k) * k, 0.0), 1.0) for j in range(k)]
 
 
 @dataclass
@@ -67,6 +74,36 @@ class StaticPour:
         return np.interp(start_ml, self.retained[::-1], self.angles[::-1])
 
 
+# Every feature column is a start factor times an angle basis function times a hold basis function, at most two of
+# them other than 1. Start factors: 1, -1, the start ramps. Angle basis: 1, s, s · angle ramps, angle ramps, hinges
+# of s (s, the volume above the lip over the scale, depends on the start volume too). Hold basis: 1, the hold ramps.
+# Written so, the features of a grid of angles × holds from one start volume are products of the bases on the two
+# axes, and those of one plan need no arrays; both are the very numbers a row-by-row evaluation gives.
+_RV, _S, _SRA, _RA, _HINGE, _RH = 2, 1, 2, 2 + KNOTS, 2 + 2 * KNOTS, 1
+
+
+@functools.cache
+def _column_bases(n_hinges: int) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """(start factor, angle basis, hold basis) index of every feature column, in the surface's column order."""
+    k = range(KNOTS)
+    cols = [(0, 0, 0), (1, 0, 0), (0, _S, 0), *((0, _S, _RH + j) for j in k), *((0, _SRA + j, 0) for j in k),
+            *((_RV + j, _S, 0) for j in k), *((_RV + j, 0, 0) for j in k), *((0, _RA + j, 0) for j in k),
+            *((0, 0, _RH + j) for j in k)]
+    if n_hinges:
+        cols += [(0, _HINGE + m, 0) for m in range(n_hinges)]
+        cols += [(0, _HINGE + m, _RH + j) for j in k for m in range(n_hinges)]
+    cols += [(_RV + i, _RA + j, 0) for i in k for j in k]
+    cols += [(0, _RA + i, _RH + j) for i in k for j in k]
+    cols += [(_RV + i, 0, _RH + j) for i in k for j in k]
+    iv, ia, ih = (np.array(c, dtype=np.intp) for c in zip(*cols, strict=True))
+    return iv, ia, ih
+
+
+@functools.cache
+def _column_triples(n_hinges: int) -> list[tuple[int, int, int]]:
+    return list(zip(*(c.tolist() for c in _column_bases(n_hinges)), strict=True))
+
+
 class MonotoneSurface:
     def __init__(self, box: Box, static: StaticPour, scale_ml: float) -> None:
         self.box = box
@@ -74,22 +111,56 @@ class MonotoneSurface:
         self.scale = scale_ml
         self.coef: FloatArray | None = None
         self.excess_knots: FloatArray = np.zeros(0)
+        self._span = np.where(box.high > box.low, box.high - box.low, 1.0)
+
+    def _unit(self, i: int, values: FloatArray) -> FloatArray:
+        """Input ``i`` (0 start, 1 angle, 2 hold) in the unit interval of the covered box, clipped."""
+        return np.clip((np.asarray(values, dtype=np.float64) - self.box.low[i]) / self._span[i], 0.0, 1.0)
+
+    def _unit_at(self, i: int, value: float) -> float:
+        return min(max((value - float(self.box.low[i])) / float(self._span[i]), 0.0), 1.0)
+
+    def _start_factors(self, start_ml: FloatArray) -> FloatArray:
+        n = len(start_ml)
+        return np.column_stack([np.ones(n), -np.ones(n), _ramps(self._unit(0, start_ml))])
+
+    def _angle_basis(self, start_ml: FloatArray, angle_deg: FloatArray) -> FloatArray:
+        s = (self.static(start_ml, angle_deg) / self.scale)[:, None]
+        ra = _ramps(self._unit(1, angle_deg))
+        # Hinges in the volume above the lip: the flow (and a gush's spill) sets in past a head, not in proportion
+        # to the angle; each is non-decreasing in start volume and angle, as the excess is.
+        return np.hstack([np.ones_like(s), s, s * ra, ra, np.maximum(0.0, s - self.excess_knots[None, :])])
+
+    def _hold_basis(self, hold_s: FloatArray) -> FloatArray:
+        return np.column_stack([np.ones(len(hold_s)), _ramps(self._unit(2, hold_s))])
 
     def features(self, x: FloatArray) -> FloatArray:
         x = np.atleast_2d(np.asarray(x, dtype=np.float64))
-        u = np.clip(self.box.unit(x), 0.0, 1.0)
-        rv, ra, rh = _ramps(u[:, 0]), _ramps(u[:, 1]), _ramps(u[:, 2])
-        s = (self.static(x[:, 0], x[:, 1]) / self.scale)[:, None]
-        # Hinges in the volume above the lip: the flow (and a gush's spill) sets in past a head, not in proportion
-        # to the angle; each is non-decreasing in start volume and angle, as the excess is.
-        cols = [np.ones((len(x), 1)), -np.ones((len(x), 1)), s, s * rh, s * ra, s * rv, rv, ra, rh]
-        if self.excess_knots.size:
-            hinges = np.maximum(0.0, s - self.excess_knots[None, :])
-            cols += [hinges, *(hinges * rh[:, [j]] for j in range(KNOTS))]
-        cols += [rv[:, [i]] * ra[:, [j]] for i in range(KNOTS) for j in range(KNOTS)]
-        cols += [ra[:, [i]] * rh[:, [j]] for i in range(KNOTS) for j in range(KNOTS)]
-        cols += [rv[:, [i]] * rh[:, [j]] for i in range(KNOTS) for j in range(KNOTS)]
-        return np.hstack(cols)
+        iv, ia, ih = _column_bases(self.excess_knots.size)
+        products = self._start_factors(x[:, 0])[:, iv] * self._angle_basis(x[:, 0], x[:, 1])[:, ia]
+        # row-major, as a stack of columns is: the product with the coefficients then sums in the same order
+        return np.ascontiguousarray(products * self._hold_basis(x[:, 2])[:, ih])
+
+    def grid_features(self, start_ml: float, angles: FloatArray, holds: FloatArray) -> FloatArray:
+        """``features`` of the grid ``angles`` × ``holds`` (ravelled, angle-major) from one start volume, from the
+        bases on the two axes: the same numbers, without evaluating every basis at every grid point."""
+        iv, ia, ih = _column_bases(self.excess_knots.size)
+        angles = np.asarray(angles, dtype=np.float64)
+        fv = self._start_factors(np.array([start_ml]))[0, iv]
+        by_angle = fv[None, :] * self._angle_basis(np.full(len(angles), start_ml), angles)[:, ia]
+        by_hold = self._hold_basis(np.asarray(holds, dtype=np.float64))[:, ih]
+        # row-major, as ``features`` is (see there)
+        return np.multiply(by_angle[:, None, :], by_hold[None, :, :], order="C").reshape(-1, len(iv))
+
+    def row_features(self, start_ml: float, angle_deg: float, hold_s: float) -> FloatArray:
+        """``features`` of one (start volume, angle, hold), in plain floats until the last step: a plan's
+        refinement evaluates about a hundred of them, and numpy's cost per call would be most of its time."""
+        fv = [1.0, -1.0, *_ramps_at(self._unit_at(0, start_ml))]
+        s = max(0.0, start_ml - float(np.interp(angle_deg, self.static.angles, self.static.retained))) / self.scale
+        ra = _ramps_at(self._unit_at(1, angle_deg))
+        ba = [1.0, s, *(s * r for r in ra), *ra, *(max(0.0, s - float(k)) for k in self.excess_knots)]
+        bh = [1.0, *_ramps_at(self._unit_at(2, hold_s))]
+        return np.array([[fv[i] * ba[j] * bh[k] for i, j, k in _column_triples(self.excess_knots.size)]])
 
     def fit(self, x: FloatArray, y: FloatArray) -> MonotoneSurface:
         """Fit with and without the excess hinges and keep the variant that predicts held-out rows better
@@ -127,9 +198,13 @@ class MonotoneSurface:
         return coef
 
     def __call__(self, x: FloatArray) -> FloatArray:
+        return self.of_features(self.features(x))
+
+    def of_features(self, features: FloatArray) -> FloatArray:
+        """The surface at rows whose ``features`` (or ``grid_features``, ``row_features``) are given."""
         if self.coef is None:
             raise RuntimeError("surface not fitted")
-        return self.features(x) @ self.coef * self.scale
+        return features @ self.coef * self.scale
 
 
 class ResidualCorrection:
@@ -150,6 +225,8 @@ class ResidualCorrection:
         self.widths = np.array([max(CORRECTION_START_FRACTION * float(span[0]), 1e-6), CORRECTION_PAST_ONSET_DEG,
                                 max(CORRECTION_HOLD_FRACTION * float(span[2]), 1e-6)])
         self.points = self._coordinates(np.atleast_2d(x))
+        self._points_sq = (self.points * self.points).sum(1)
+        self._points_t = self.points.T
         self.residuals = np.asarray(residuals, dtype=np.float64).reshape(len(self.points), -1)
 
     def _coordinates(self, x: FloatArray) -> FloatArray:
@@ -157,8 +234,11 @@ class ResidualCorrection:
         return np.column_stack([x[:, 0], past_onset, x[:, 2]]) / self.widths
 
     def _weights(self, x: FloatArray) -> FloatArray:
-        q = self._coordinates(np.atleast_2d(np.asarray(x, dtype=np.float64)))
-        d2 = (q * q).sum(1)[:, None] + (self.points * self.points).sum(1)[None, :] - 2.0 * q @ self.points.T
+        return self._weights_at(self._coordinates(np.atleast_2d(np.asarray(x, dtype=np.float64))))
+
+    def _weights_at(self, q: FloatArray) -> FloatArray:
+        """Kernel weights of points given in the kernel's coordinates (rows of ``q``)."""
+        d2 = (q * q).sum(1)[:, None] + self._points_sq[None, :] - 2.0 * q @ self._points_t
         return np.exp(-0.5 * np.maximum(d2, 0.0))
 
     @staticmethod
@@ -170,14 +250,30 @@ class ResidualCorrection:
         w = self._weights(x)
         return self._faded(w @ self.residuals, w.sum(axis=1))
 
-    def on_grid(self, start: float, angles: FloatArray, holds: FloatArray) -> FloatArray:
+    def at_start(self, start: float) -> Callable[[float, float], FloatArray]:
+        """``__call__`` at single (angle, hold) points from one start volume, whose flow onset it looks up once."""
+        onset = self.static.onset_deg(start)
+
+        def correction(angle: float, hold: float) -> FloatArray:
+            w = self._weights_at(np.array([[start, angle - onset, hold]]) / self.widths)
+            return self._faded(w @ self.residuals, w.sum(axis=1))
+
+        return correction
+
+    def hold_weights(self, holds: FloatArray) -> FloatArray:
+        """(holds, pours) the kernel's factor in hold time: ``on_grid`` takes it from a caller that keeps it for a
+        fixed set of holds (it depends on nothing else)."""
+        return np.exp(-0.5 * (np.asarray(holds, dtype=np.float64)[:, None] / self.widths[2]
+                              - self.points[None, :, 2]) ** 2)
+
+    def on_grid(self, start: float, angles: FloatArray, holds: FloatArray,
+                hold_weights: FloatArray | None = None) -> FloatArray:
         """``__call__`` on the grid of ``angles`` × ``holds`` (ravelled, angle-major) from one start volume: the
         kernel factorises by dimension there, so the grid costs two small products instead of a weight per pair."""
         past_onset = (np.asarray(angles, dtype=np.float64) - self.static.onset_deg(start)) / self.widths[1]
         w_start = np.exp(-0.5 * (start / self.widths[0] - self.points[:, 0]) ** 2)
         w_angle = np.exp(-0.5 * (past_onset[:, None] - self.points[None, :, 1]) ** 2) * w_start
-        w_hold = np.exp(-0.5 * (np.asarray(holds, dtype=np.float64)[:, None] / self.widths[2]
-                                - self.points[None, :, 2]) ** 2)
+        w_hold = self.hold_weights(holds) if hold_weights is None else hold_weights
         totals = np.stack([((w_angle * r) @ w_hold.T).ravel() for r in self.residuals.T], axis=1)
         return self._faded(totals, (w_angle @ w_hold.T).ravel())
 
