@@ -1,23 +1,49 @@
-"""Plan latency over HTTP, ``surface`` against ``lookup``, on the shipped pool (p50/p99 of 200 requests each).
+"""Plan latency over HTTP, ``surface`` (the default) against ``lookup`` side by side, and the planner's start-up.
 
-    python -m bench.planner.bench_plan_latency [--n 200] [--pool DIR]
+    python -m bench.planner.bench_plan_latency [--n 200] [--pool DIR] [--startups 3] [--label NAME]
+
+The planner runs as its own process (``python -m labpour.planner``, as deployed), started ``--startups`` times:
+each start is timed from the spawn to the first ``GET /ready`` that answers 200 (imports, pool, surfaces and
+caches), and, in a separate fresh interpreter, the planner's build alone (``Planner(Pool.load(...))``). The last
+server then answers ``--n`` random requests per plannable pair, each planned by both methods one after the other,
+so that whatever else the machine does hits both alike; the lookup (a scan of the pool's rows, no model) is the
+baseline. Results: ``bench/results/planner_plan_latency[_LABEL].json`` and ``.md``, with date, commit and machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
 import random
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import httpx
 
-from labpour.core.testing import serve_app
-from labpour.planner.app import create_app
+from labpour.core.stack import REPO_ROOT
+from labpour.core.testing import free_port
 from labpour.planner.pool import shipped_pool_dir
-from labpour.planner.settings import PlannerSettings
+
+RESULTS = REPO_ROOT / "bench" / "results"
+READY_TIMEOUT_S = 120.0
+WARM_UP = 5  # requests per pair and method before timing (first use of a pair's caches)
+BUILD_SNIPPET = """
+import sys, time
+t0 = time.perf_counter()
+from labpour.planner.planner import Planner
+from labpour.planner.pool import Pool
+t1 = time.perf_counter()
+Planner(Pool.load(__import__("pathlib").Path(sys.argv[1])))
+print(t1 - t0, time.perf_counter() - t1)
+"""
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -25,35 +51,160 @@ def percentile(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))]
 
 
+def machine() -> dict[str, Any]:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "load_average": [round(v, 2) for v in os.getloadavg()]}
+
+
+def commit() -> str:
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True).stdout.strip()
+
+    head = git("rev-parse", "--short=12", "HEAD")
+    return head + ("-dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
+def planner_build_s(pool: Path) -> tuple[float, float]:
+    """(import, build) seconds of the planner in a fresh interpreter."""
+    out = subprocess.run([sys.executable, "-c", BUILD_SNIPPET, str(pool)], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    imports, build = (float(v) for v in out.stdout.split())
+    return imports, build
+
+
+class PlannerProcess:
+    """``python -m labpour.planner`` on a free port; ``ready_s``: spawn to the first 200 from ``/ready``."""
+
+    def __init__(self, pool: Path, state: Path) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "LABPOUR_PLANNER_PORT": str(self.port),
+               "LABPOUR_PLANNER_POOL_DIR": str(pool), "LABPOUR_PLANNER_STATE_DIR": str(state),
+               "LABPOUR_PLANNER_LOG_LEVEL": "WARNING"}
+        t0 = time.perf_counter()
+        self.proc = subprocess.Popen([sys.executable, "-m", "labpour.planner"], env=env,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = t0 + READY_TIMEOUT_S
+        while True:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the planner exited with {self.proc.returncode} before it was ready")
+            try:
+                if httpx.get(f"{self.url}/ready", timeout=1.0).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.perf_counter() > deadline:
+                self.stop()
+                raise RuntimeError(f"the planner was not ready in {READY_TIMEOUT_S} s")
+            time.sleep(0.005)  # polling the condition, not waiting for a guess
+        self.ready_s = time.perf_counter() - t0
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def latencies(url: str, n: int, seed: int) -> list[dict[str, Any]]:
+    rng = random.Random(seed)
+    rows = []
+    with httpx.Client(base_url=url, timeout=60) as client:
+        pairs = [(c["name"], r) for c in client.get("/containers").json()["containers"] for r in c["receivers"]]
+        for name, r in pairs:
+            lo, hi = r["start_volume_ml"]["low"], r["start_volume_ml"]["high"]
+            bodies = []
+            for _ in range(n + WARM_UP):
+                start = rng.uniform(lo, hi)
+                bodies.append({"container": name, "receiver": r["receiver"], "start_volume_ml": start,
+                               "target_volume_ml": rng.uniform(0.05, 0.5) * start})
+            times: dict[str, list[float]] = {"surface": [], "lookup": []}
+            planned = {"surface": 0, "lookup": 0}
+            for i, body in enumerate(bodies):
+                for method in ("surface", "lookup"):
+                    # the default method is the surface: its requests name no method, as a client's do
+                    payload = body if method == "surface" else {**body, "method": "lookup"}
+                    t0 = time.perf_counter()
+                    resp = client.post("/plan-pour", json=payload)
+                    dt = (time.perf_counter() - t0) * 1000
+                    if resp.status_code not in (200, 422):
+                        raise RuntimeError(f"{resp.status_code}: {resp.text[:300]}")
+                    if i >= WARM_UP:
+                        times[method].append(dt)
+                        planned[method] += resp.status_code == 200
+            for method, t in times.items():
+                rows.append({"pair": f"{name} → {r['receiver']}", "method": method, "requests": len(t),
+                             "planned": planned[method], "p50_ms": round(percentile(t, 50), 3),
+                             "p99_ms": round(percentile(t, 99), 3), "mean_ms": round(statistics.fmean(t), 3)})
+    return rows
+
+
+def markdown(result: dict[str, Any]) -> str:
+    m, s = result["machine"], result["startup"]
+    lines = [f"# Plan latency over HTTP and planner start-up{' (' + result['label'] + ')' if result['label'] else ''}",
+             "", f"- date: {result['date']}", f"- commit: {result['commit']}",
+             f"- machine: {m['host']}, {m['cpu']}, {m['cores']} cores, Python {m['python']}; load average "
+             f"{m['load_average']} at the start, {result['load_average_end']} at the end",
+             f"- pool: {result['pool_hash']}; {result['n']} random requests per pair (targets 5-50 % of the start), "
+             "each planned by both methods one after the other; lookup is the baseline", "",
+             "| pair | method | p50 ms | p99 ms | mean ms | planned | p50 / lookup's |", "|---|---|---|---|---|---|---|"]
+    base = {r["pair"]: r["p50_ms"] for r in result["latency"] if r["method"] == "lookup"}
+    for r in result["latency"]:
+        lines.append(f"| {r['pair']} | {r['method']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['mean_ms']:.2f} | "
+                     f"{r['planned']}/{r['requests']} | {r['p50_ms'] / base[r['pair']]:.2f} |")
+    lines += ["", "Start-up (median of the starts; each value in brackets):", "",
+              f"- spawn to the first 200 from `/ready`: {s['ready_s_median']:.2f} s {s['ready_s']}",
+              f"- planner build alone, fresh interpreter: {s['build_s_median']:.3f} s {s['build_s']} "
+              f"(after {s['import_s_median']:.2f} s of imports)", ""]
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--pool", type=Path, default=None)
+    ap.add_argument("--startups", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--label", default="", help="suffix of the results files, e.g. a baseline's name")
     args = ap.parse_args()
-    rng = random.Random(11)
+    pool = (args.pool or shipped_pool_dir()).resolve()
+    result: dict[str, Any] = {"label": args.label, "date": datetime.now(UTC).isoformat(timespec="seconds"),
+                              "commit": commit(), "machine": machine(), "n": args.n}
+    builds = [planner_build_s(pool) for _ in range(args.startups)]
+    ready = []
     with tempfile.TemporaryDirectory() as state:
-        settings = PlannerSettings(state_dir=Path(state), pool_dir=args.pool or shipped_pool_dir(), log_level="WARNING")
-        with serve_app(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
-            pairs = [(c["name"], r) for c in client.get("/containers").json()["containers"] for r in c["receivers"]]
-            print(f"{'pair':44s} {'method':8s} {'p50 ms':>8s} {'p99 ms':>8s} {'mean cost mL':>13s}")
-            for name, r in pairs:
-                lo, hi = r["start_volume_ml"]["low"], r["start_volume_ml"]["high"]
-                requests = []
-                for _ in range(args.n):
-                    start = rng.uniform(lo, hi)
-                    requests.append({"container": name, "receiver": r["receiver"], "start_volume_ml": start,
-                                     "target_volume_ml": rng.uniform(0.05, 0.5) * start})
-                for method in ("surface", "lookup"):
-                    times, costs = [], []
-                    for body in requests:
-                        t0 = time.perf_counter()
-                        resp = client.post("/plan-pour", json={**body, "method": method})
-                        times.append((time.perf_counter() - t0) * 1000)
-                        if resp.status_code == 200:
-                            costs.append(resp.json()["cost_ml"])
-                    print(f"{name + ' → ' + r['receiver']:44s} {method:8s} {percentile(times, 50):8.2f} "
-                          f"{percentile(times, 99):8.2f} {statistics.fmean(costs) if costs else float('nan'):13.2f}"
-                          f"  ({len(costs)}/{len(requests)} planned)")
+        for k in range(args.startups):
+            server = PlannerProcess(pool, Path(state) / str(k))
+            ready.append(round(server.ready_s, 3))
+            if k < args.startups - 1:
+                server.stop()
+        try:
+            result["pool_hash"] = httpx.get(f"{server.url}/pool").json()["pool_hash"]
+            result["latency"] = latencies(server.url, args.n, args.seed)
+        finally:
+            server.stop()
+    result["startup"] = {"ready_s": ready, "ready_s_median": statistics.median(ready),
+                         "build_s": [round(b, 3) for _, b in builds],
+                         "build_s_median": statistics.median(b for _, b in builds),
+                         "import_s_median": statistics.median(i for i, _ in builds)}
+    result["load_average_end"] = [round(v, 2) for v in os.getloadavg()]
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    stem = RESULTS / f"planner_plan_latency{'_' + args.label if args.label else ''}"
+    stem.with_suffix(".json").write_text(json.dumps(result, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
+    text = markdown(result)
+    stem.with_suffix(".md").write_text(text, encoding="utf-8")
+    print(text)
+    print(f"written: {stem}.json, {stem}.md")
 
 
 if __name__ == "__main__":

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 import numpy as np
 from fastapi import APIRouter, FastAPI, Request
+from threadpoolctl import threadpool_limits
 
 from labpour.core.app import create_app as create_service_app
 from labpour.core.containers import CONTAINERS, UnknownContainerError, get_container
@@ -35,6 +37,7 @@ from labpour.planner.trajectory import GripGeometry, PourProfile, base_path, urs
 SERVICE_NAME = "pour-planner"
 
 
+@functools.cache
 def grip_for(container: str) -> GripGeometry:
     c = get_container(container)
     lever, angle = c.pour_lever(c.pour_start_tilt_rad)
@@ -59,7 +62,10 @@ def received_curve(pool: Pool, row: int | None) -> tuple[list[CurvePoint], dict[
     return [CurvePoint(t_s=round(float(t[i]), 4), received_ml=round(float(v[i]), 3)) for i in keep], source
 
 
-def build_response(req: PlanPourRequest, plan: Plan, settings: PlannerSettings, pool: Pool) -> PlanPourResponse:
+def build_response(req: PlanPourRequest, plan: Plan, settings: PlannerSettings, pool: Pool,
+                   curves: dict[int | None, tuple[list[CurvePoint], dict[str, float] | None]] | None = None,
+                   ) -> PlanPourResponse:
+    """``curves``: the received curves already built, by pool row (a pool pour's curve never changes)."""
     pose = np.asarray(req.start_tcp_pose or settings.start_tcp_pose, dtype=np.float64)
     profile = PourProfile(math.radians(plan.angular_speed_deg_s), math.radians(plan.stop_angle_deg), plan.hold_s)
     direction = np.asarray(settings.pour_direction, dtype=np.float64)
@@ -71,7 +77,13 @@ def build_response(req: PlanPourRequest, plan: Plan, settings: PlannerSettings, 
                                 rotation_axis=path.rotation_axis.tolist(),
                                 angular_speed_deg_s=plan.angular_speed_deg_s, stop_angle_deg=plan.stop_angle_deg,
                                 hold_s=plan.hold_s, duration_s=profile.duration_s, waypoints=waypoints)
-    curve, curve_pour = received_curve(pool, plan.pool_row)
+    if curves is None:
+        curve, curve_pour = received_curve(pool, plan.pool_row)
+    else:
+        if plan.pool_row not in curves:
+            curves[plan.pool_row] = received_curve(pool, plan.pool_row)
+        curve, curve_pour = curves[plan.pool_row]
+    curve_pour = dict(curve_pour) if curve_pour is not None else None
     return PlanPourResponse(
         container=req.container, receiver=req.receiver, method=req.method, start_volume_ml=req.start_volume_ml,
         target_volume_ml=req.target_volume_ml, stop_angle_deg=plan.stop_angle_deg, stop_time_s=plan.hold_s,
@@ -104,6 +116,10 @@ def create_app(settings: PlannerSettings | None = None) -> FastAPI:
     settings = settings or PlannerSettings()
     pool_dir = settings.pool_dir or shipped_pool_dir()
     holder: dict[str, object] = {}
+    curves: dict[int | None, tuple[list[CurvePoint], dict[str, float] | None]] = {}
+    # One BLAS thread: a plan's products are small (the grid's largest is 193 x 512 by 512 x 33), and OpenBLAS's own
+    # threads, on top of the server's, made that one take 16 ms instead of 0.13 ms on a busy two-core machine.
+    threadpool_limits(1, user_api="blas")
 
     def planner() -> Planner:
         if "planner" not in holder:
@@ -130,7 +146,7 @@ def create_app(settings: PlannerSettings | None = None) -> FastAPI:
         except PlanningError as exc:
             raise ProblemError(422, exc.detail, field=exc.field, **({"valid": exc.valid} if exc.valid else {})) from None
         request.app.state.plans_total.labels(req.method).inc()
-        return build_response(req, plan, settings, p.pool)
+        return build_response(req, plan, settings, p.pool, curves)
 
     @router.get("/containers", response_model=ContainersResponse, summary="What can be planned, and the covered ranges")
     def containers() -> ContainersResponse:

@@ -93,9 +93,20 @@ class PairModel:
         self.grid_angles, self.grid_holds = (g.ravel() for g in np.meshgrid(self.angle_axis, self.hold_axis,
                                                                               indexing="ij"))
         self.grid_hold_weights = self.correction.hold_weights(self.hold_axis)
-        # the two surfaces share their features when they share their hinges (the hinges are the same quantiles of
-        # the pool's volume above the lip, kept or dropped by each surface's cross-validation)
-        self.shared_features = np.array_equal(self.poured.excess_knots, self.spill.excess_knots)
+        # One feature matrix serves both surfaces: the one with the hinges (the same quantiles of the pool's volume
+        # above the lip for both, kept or dropped by each one's cross-validation) has every column the other has.
+        self.wide = self.poured if self.poured.excess_knots.size >= self.spill.excess_knots.size else self.spill
+        self.columns = {name: surf.columns_within(self.wide) for name, surf in (("poured", self.poured),
+                                                                              ("spill", self.spill))}
+
+    def surfaces_of(self, wide_features: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(poured, spill) surfaces at rows whose features of the wide surface are given."""
+        out = []
+        for name, surf in (("poured", self.poured), ("spill", self.spill)):
+            cols = self.columns[name]
+            own = wide_features if len(cols) == wide_features.shape[1] else np.take(wide_features, cols, axis=1)
+            out.append(surf.of_features(own))
+        return out[0], out[1]
 
     @property
     def plannable(self) -> bool:
@@ -130,10 +141,7 @@ class PairModel:
 
     def planning_grid(self, start: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box."""
-        features = self.poured.grid_features(start, self.angle_axis, self.hold_axis)
-        spill_features = features if self.shared_features else self.spill.grid_features(start, self.angle_axis,
-                                                                                          self.hold_axis)
-        surfaces = np.column_stack([self.poured.of_features(features), self.spill.of_features(spill_features)])
+        surfaces = np.column_stack(self.surfaces_of(self.wide.grid_features(start, self.angle_axis, self.hold_axis)))
         x = np.column_stack([np.full(len(surfaces), start), self.grid_angles, self.grid_holds])
         correction = self.correction.on_grid(start, self.angle_axis, self.hold_axis, self.grid_hold_weights)
         recv, spill = self._corrected(x, surfaces + correction)
@@ -266,15 +274,15 @@ class StartSection:
         self.model = model
         self.start = start
         self.correction_at = model.correction.at_start(start)
+        self.features_at = model.wide.row_features_from(start)
 
     def at(self, angle: float, hold: float) -> tuple[float, float]:
         """(received, spilled) mL of one plan."""
         m = self.model
-        features = m.poured.row_features(self.start, angle, hold)
-        spill_features = features if m.shared_features else m.spill.row_features(self.start, angle, hold)
+        poured_surface, spill_surface = m.surfaces_of(self.features_at(angle, hold))
         correction = self.correction_at(angle, hold)[0]
-        poured = float(m.poured.of_features(features)[0]) + float(correction[0])
-        spill = float(m.spill.of_features(spill_features)[0]) + float(correction[1])
+        poured = float(poured_surface[0]) + float(correction[0])
+        spill = float(spill_surface[0]) + float(correction[1])
         # PairModel._corrected, on one row
         poured = min(max(poured, 0.0), self.start)
         spill = min(max(spill, m.min_spill_share * poured), poured)

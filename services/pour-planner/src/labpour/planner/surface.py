@@ -153,14 +153,35 @@ class MonotoneSurface:
         return np.multiply(by_angle[:, None, :], by_hold[None, :, :], order="C").reshape(-1, len(iv))
 
     def row_features(self, start_ml: float, angle_deg: float, hold_s: float) -> FloatArray:
-        """``features`` of one (start volume, angle, hold), in plain floats until the last step: a plan's
-        refinement evaluates about a hundred of them, and numpy's cost per call would be most of its time."""
-        fv = [1.0, -1.0, *_ramps_at(self._unit_at(0, start_ml))]
-        s = max(0.0, start_ml - float(np.interp(angle_deg, self.static.angles, self.static.retained))) / self.scale
-        ra = _ramps_at(self._unit_at(1, angle_deg))
-        ba = [1.0, s, *(s * r for r in ra), *ra, *(max(0.0, s - float(k)) for k in self.excess_knots)]
-        bh = [1.0, *_ramps_at(self._unit_at(2, hold_s))]
-        return np.array([[fv[i] * ba[j] * bh[k] for i, j, k in _column_triples(self.excess_knots.size)]])
+        """``features`` of one (start volume, angle, hold)."""
+        return self.row_features_from(start_ml)(angle_deg, hold_s)
+
+    def row_features_from(self, start_ml: float) -> Callable[[float, float], FloatArray]:
+        """``row_features`` at one start volume, whose factors it computes once: a plan's refinement evaluates about
+        a hundred (angle, hold) points, and numpy's cost per call would be most of their time, so the bases of a
+        point are plain floats and its features three products of small arrays."""
+        iv, ia, ih = _column_bases(self.excess_knots.size)
+        by_start = self._start_factors(np.array([start_ml]))[0, iv]
+        knots = [float(k) for k in self.excess_knots]
+        table_angles, table_retained = self.static.angles, self.static.retained
+        low, span, scale = [float(v) for v in self.box.low], [float(v) for v in self._span], self.scale
+
+        def features(angle_deg: float, hold_s: float) -> FloatArray:
+            s = max(0.0, start_ml - float(np.interp(angle_deg, table_angles, table_retained))) / scale
+            ra = _ramps_at(min(max((angle_deg - low[1]) / span[1], 0.0), 1.0))
+            ba = np.array([1.0, s, *(s * r for r in ra), *ra, *(max(0.0, s - k) for k in knots)])
+            bh = np.array([1.0, *_ramps_at(min(max((hold_s - low[2]) / span[2], 0.0), 1.0))])
+            return ((by_start * ba[ia]) * bh[ih]).reshape(1, -1)
+
+        return features
+
+    def columns_within(self, other: MonotoneSurface) -> NDArray[np.intp]:
+        """Where this surface's feature columns are among ``other``'s, whose hinges must be this one's or, if this
+        one has none, any: the two then need one feature matrix between them."""
+        if self.excess_knots.size and not np.array_equal(self.excess_knots, other.excess_knots):
+            raise ValueError("the surfaces' hinges differ")
+        wide = {c: i for i, c in enumerate(_column_triples(other.excess_knots.size))}
+        return np.array([wide[c] for c in _column_triples(self.excess_knots.size)], dtype=np.intp)
 
     def fit(self, x: FloatArray, y: FloatArray) -> MonotoneSurface:
         """Fit with and without the excess hinges and keep the variant that predicts held-out rows better

@@ -144,11 +144,13 @@ def urscript_program(path: BasePath, name: str = "labpour_pour", acceleration: f
              "  textmsg(\"labpour: pour start\")"]
     poses, times = path.tcp_poses, path.t_s
     lines.append(f"  movel(p[{', '.join(f'{v:.6f}' for v in poses[0])}], a={acceleration}, v=0.05)")
+    # np.allclose(poses[k], poses[k - 1], atol=1e-12) for every segment at once
+    unmoved = np.all(np.abs(poses[1:] - poses[:-1]) <= 1e-12 + 1e-5 * np.abs(poses[:-1]), axis=1)
     for k in range(1, len(times)):
         dt = float(times[k] - times[k - 1])
         if dt <= 0:
             continue
-        if np.allclose(poses[k], poses[k - 1], atol=1e-12):
+        if unmoved[k - 1]:
             lines.append(f"  sleep({dt:.4f})")
             continue
         lines.append(f"  movel(p[{', '.join(f'{v:.6f}' for v in poses[k])}], a={acceleration}, v=0.25, t={dt:.4f}, r=0)")
