@@ -28,6 +28,7 @@ from typing import Any
 
 import httpx
 
+import labpour.planner
 from labpour.core.stack import REPO_ROOT
 from labpour.core.testing import free_port
 from labpour.planner.pool import shipped_pool_dir
@@ -155,6 +156,8 @@ def markdown(result: dict[str, Any]) -> str:
              "", f"- date: {result['date']}", f"- commit: {result['commit']}",
              f"- machine: {m['host']}, {m['cpu']}, {m['cores']} cores, Python {m['python']}; load average "
              f"{m['load_average']} at the start, {result['load_average_end']} at the end",
+             *([f"- note: {result['note']}"] if result["note"] else []),
+             f"- planner code: `{result['planner_source']}`",
              f"- pool: {result['pool_hash']}; {result['n']} random requests per pair (targets 5-50 % of the start), "
              "each planned by both methods one after the other; lookup is the baseline", "",
              "| pair | method | p50 ms | p99 ms | mean ms | planned | p50 / lookup's |", "|---|---|---|---|---|---|---|"]
@@ -176,10 +179,12 @@ def main() -> None:
     ap.add_argument("--startups", type=int, default=3)
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--label", default="", help="suffix of the results files, e.g. a baseline's name")
+    ap.add_argument("--note", default="", help="what the run measured, in the results (e.g. which planner code)")
     args = ap.parse_args()
     pool = (args.pool or shipped_pool_dir()).resolve()
     result: dict[str, Any] = {"label": args.label, "date": datetime.now(UTC).isoformat(timespec="seconds"),
-                              "commit": commit(), "machine": machine(), "n": args.n}
+                              "commit": commit(), "machine": machine(), "n": args.n, "note": args.note,
+                              "planner_source": str(Path(labpour.planner.__file__).parent)}
     builds = [planner_build_s(pool) for _ in range(args.startups)]
     ready = []
     with tempfile.TemporaryDirectory() as state:
