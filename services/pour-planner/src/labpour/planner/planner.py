@@ -271,21 +271,27 @@ class StartSection:
     number, without its arrays: the refinement evaluates about a hundred plans from the same start."""
 
     def __init__(self, model: PairModel, start: float) -> None:
-        self.model = model
         self.start = start
+        self.min_spill_share = model.min_spill_share
         self.correction_at = model.correction.at_start(start)
         self.features_at = model.wide.row_features_from(start)
+        width = len(model.columns["poured" if model.wide is model.poured else "spill"])
+        # (coefficients, scale, columns among the wide features or None for all of them) of each surface
+        self.surfaces = [(surf.coef, surf.scale, None if len(model.columns[name]) == width else model.columns[name])
+                         for name, surf in (("poured", model.poured), ("spill", model.spill))]
 
     def at(self, angle: float, hold: float) -> tuple[float, float]:
-        """(received, spilled) mL of one plan."""
-        m = self.model
-        poured_surface, spill_surface = m.surfaces_of(self.features_at(angle, hold))
+        """(received, spilled) mL of one plan: ``PairModel.surfaces_of``, the correction and
+        ``PairModel._corrected`` on one row, written out (the refinement's ~100 steps)."""
+        features = self.features_at(angle, hold)
         correction = self.correction_at(angle, hold)[0]
-        poured = float(poured_surface[0]) + float(correction[0])
-        spill = float(spill_surface[0]) + float(correction[1])
-        # PairModel._corrected, on one row
+        (poured_coef, poured_scale, poured_cols), (spill_coef, spill_scale, spill_cols) = self.surfaces
+        poured_features = features if poured_cols is None else np.take(features, poured_cols, axis=1)
+        spill_features = features if spill_cols is None else np.take(features, spill_cols, axis=1)
+        poured = float((poured_features @ poured_coef * poured_scale)[0]) + float(correction[0])
+        spill = float((spill_features @ spill_coef * spill_scale)[0]) + float(correction[1])
         poured = min(max(poured, 0.0), self.start)
-        spill = min(max(spill, m.min_spill_share * poured), poured)
+        spill = min(max(spill, self.min_spill_share * poured), poured)
         return poured - spill, spill
 
 

@@ -272,12 +272,15 @@ class ResidualCorrection:
         return self._faded(w @ self.residuals, w.sum(axis=1))
 
     def at_start(self, start: float) -> Callable[[float, float], FloatArray]:
-        """``__call__`` at single (angle, hold) points from one start volume, whose flow onset it looks up once."""
+        """``__call__`` at single (angle, hold) points from one start volume, whose flow onset it looks up once;
+        ``_weights_at`` and ``_faded`` written out, their calls being a fifth of a point's cost."""
         onset = self.static.onset_deg(start)
+        widths, points_sq, points_t, residuals = self.widths, self._points_sq[None, :], self._points_t, self.residuals
 
         def correction(angle: float, hold: float) -> FloatArray:
-            w = self._weights_at(np.array([[start, angle - onset, hold]]) / self.widths)
-            return self._faded(w @ self.residuals, w.sum(axis=1))
+            q = np.array([[start, angle - onset, hold]]) / widths
+            w = np.exp(-0.5 * np.maximum((q * q).sum(1)[:, None] + points_sq - 2.0 * q @ points_t, 0.0))
+            return w @ residuals / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)[:, None]
 
         return correction
 
