@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
-import asyncio
+import base64
 import json
+import threading
 from collections import OrderedDict
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Header, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
 from labpour.core.app import create_app as create_service_app
 from labpour.core.clients import ServiceError
+from labpour.core.conditional import IF_NONE_MATCH, NOT_MODIFIED_RESPONSE, conditional_json, etag_of
 from labpour.core.contracts.orchestrator import (
     TERMINAL_STATUSES,
     Inventory,
@@ -41,6 +45,7 @@ from labpour.orchestrator import __version__
 from labpour.orchestrator import inventory as inv
 from labpour.orchestrator.belief import entered_sd_ml
 from labpour.orchestrator.engine import Engine
+from labpour.orchestrator.feed import FINISHED_EVENT, Frame, sse_frame
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.steps import StepHandlers
 from labpour.orchestrator.store import (
@@ -212,47 +217,105 @@ def _accepted(run: RunRow) -> JSONResponse:
     return JSONResponse(body.model_dump(), status_code=202, headers={"Location": f"/runs/{run.id}"})
 
 
-@router.get("/runs/{run_id}", response_model=Run, tags=["runs"], summary="A run: state, progress, step results")
-async def get_run(run_id: str, request: Request) -> Response:
-    store, engine, _ = _state(request)
-    cache: RunViewCache = request.app.state.run_views
-    version = store.version  # read before the view is built: a change meanwhile makes the next GET rebuild
-    body = cache.get(run_id, version)
-    if body is None:
-        with store.read() as session:
-            body = run_view(session, _get_run(session, run_id), engine).model_dump_json().encode()
-        cache.put(run_id, version, body)
-    return Response(body, media_type="application/json")
+@router.get("/runs/{run_id}", response_model=Run, tags=["runs"], summary="A run: state, progress, step results",
+            responses=NOT_MODIFIED_RESPONSE)
+async def get_run(run_id: str, request: Request,
+                  if_none_match: Annotated[str | None, Header(alias=IF_NONE_MATCH)] = None) -> Response:
+    """Carries an ``ETag``; sent back as ``If-None-Match`` it gets 304 while the run is unchanged."""
+    view = await cached_view(request, run_id)
+    return conditional_json(view.body, view.etag, if_none_match)
+
+
+@dataclass(frozen=True)
+class CachedView:
+    run_version: int
+    # The store's version when the view was built, for a run still queued or moving: its queue
+    # position and remaining time depend on the other runs. None for a finished run.
+    store_version: int | None
+    body: bytes
+    etag: str
 
 
 class RunViewCache:
-    """Serialized run views, valid while no event has been written since (bounded, LRU)."""
+    """Encoded run views, valid while their run (and, for an unfinished run, the store) is at the
+    version the view was built at. Bounded, least recently used out; shared by the event loop and
+    the threadpool."""
 
-    def __init__(self, size: int = 512) -> None:
-        self.size = size
-        self._views: OrderedDict[str, tuple[int, bytes]] = OrderedDict()
+    def __init__(self, store: Store, engine: Engine, size: int = 1024) -> None:
+        self.store, self.engine, self.size = store, engine, size
+        self._views: OrderedDict[str, CachedView] = OrderedDict()
+        self._lock = threading.Lock()
 
-    def get(self, run_id: str, version: int) -> bytes | None:
-        hit = self._views.get(run_id)
-        if hit is None or hit[0] != version:
-            return None
-        self._views.move_to_end(run_id)
-        return hit[1]
+    def get(self, run_id: str) -> CachedView | None:
+        with self._lock:
+            view = self._views.get(run_id)
+            if view is None or view.run_version != self.store.run_version(run_id) or \
+                    view.store_version not in (None, self.store.version):
+                return None
+            self._views.move_to_end(run_id)
+            return view
 
-    def put(self, run_id: str, version: int, body: bytes) -> None:
-        self._views[run_id] = (version, body)
-        self._views.move_to_end(run_id)
-        while len(self._views) > self.size:
-            self._views.popitem(last=False)
+    def build(self, session: Any, run: RunRow, run_version: int, store_version: int) -> CachedView:
+        """Encode ``run``'s view; the versions are the ones read before ``session`` began."""
+        body = run_view(session, run, self.engine).model_dump_json().encode()
+        view = CachedView(run_version, None if run.status in TERMINAL_STATUSES else store_version, body, etag_of(body))
+        with self._lock:
+            self._views[run.id] = view
+            self._views.move_to_end(run.id)
+            while len(self._views) > self.size:
+                self._views.popitem(last=False)
+        return view
+
+    def load(self, run_id: str) -> CachedView:
+        """The current view of ``run_id``, built from the database if need be (blocking: threadpool)."""
+        view = self.get(run_id)
+        if view is not None:
+            return view
+        run_version, store_version = self.store.run_version(run_id), self.store.version
+        with self.store.read() as session:
+            return self.build(session, _get_run(session, run_id), run_version, store_version)
+
+
+async def cached_view(request: Request, run_id: str) -> CachedView:
+    """The cached view, or one built in the threadpool: the event loop never waits on the database."""
+    cache: RunViewCache = request.app.state.run_views
+    view = cache.get(run_id)
+    if view is not None:
+        return view
+    return await run_in_threadpool(cache.load, run_id)
+
+
+# Opaque to clients: base64url of "seq:<n>", the arrival number of the page's last (oldest) run.
+def _cursor_of(seq: int) -> str:
+    return base64.urlsafe_b64encode(f"seq:{seq}".encode()).decode().rstrip("=")
+
+
+def _seq_of_cursor(cursor: str) -> int:
+    try:
+        text = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
+        kind, _, value = text.partition(":")
+        if kind != "seq" or not value.isdigit():
+            raise ValueError(text)
+        return int(value)
+    except ValueError as exc:  # binascii.Error and UnicodeDecodeError are ValueErrors
+        raise ProblemError(422, "cursor is not one this service gave (take next_cursor of a GET /runs page)",
+                           field="query.cursor") from exc
 
 
 @router.get("/runs", response_model=RunList, tags=["runs"], summary="Runs, newest first, with filters")
 def list_runs(request: Request, status: RunStatus | None = None, workflow: str | None = None,
               flask: str | None = None, created_after: str | None = None,
-              limit: Annotated[int, Query(ge=1, le=500)] = 50, offset: Annotated[int, Query(ge=0)] = 0) -> RunList:
-    store, engine, _ = _state(request)
+              limit: Annotated[int, Query(ge=1, le=500)] = 50, offset: Annotated[int, Query(ge=0)] = 0,
+              cursor: Annotated[str | None, Query(description="next_cursor of the page before: the runs "
+                                                              "older than that page's last")] = None) -> Response:
+    """A page of runs. ``next_cursor`` continues after this page (null on the last): runs added
+    meanwhile are newer, so they never shift a later page (``offset`` pages do shift)."""
+    store, _, _ = _state(request)
+    cache: RunViewCache = request.app.state.run_views
     if workflow is not None and workflow not in WORKFLOWS:
         raise ProblemError(422, f"Unknown workflow {workflow!r}", field="query.workflow")
+    if cursor is not None and offset:
+        raise ProblemError(422, "Give cursor or offset, not both", field="query.offset")
     query = select(RunRow)
     if status:
         query = query.where(RunRow.status == status)
@@ -262,10 +325,20 @@ def list_runs(request: Request, status: RunStatus | None = None, workflow: str |
         query = query.where(RunRow.flask == flask)
     if created_after:
         query = query.where(RunRow.created_at > created_after)
+    page = query if cursor is None else query.where(RunRow.seq < _seq_of_cursor(cursor))
+    # Versions read before the session's snapshot, as for one view (RunViewCache.load).
+    run_versions, store_version = store.run_versions(), store.version
     with store.read() as session:
         total = int(session.scalar(select(func.count()).select_from(query.subquery())) or 0)
-        rows = session.scalars(query.order_by(RunRow.seq.desc()).limit(limit).offset(offset)).all()
-        return RunList(runs=[run_view(session, r, engine) for r in rows], total=total)
+        rows = session.scalars(page.order_by(RunRow.seq.desc()).limit(limit + 1).offset(offset)).all()
+        more, rows = len(rows) > limit, rows[:limit]
+        views = []
+        for row in rows:
+            view = cache.get(row.id) or cache.build(session, row, run_versions.get(row.id, 0), store_version)
+            views.append(view.body)
+    next_cursor = json.dumps(_cursor_of(rows[-1].seq) if more else None)
+    body = b'{"runs":[' + b",".join(views) + f'],"total":{total},"next_cursor":{next_cursor}}}'.encode()
+    return Response(body, media_type="application/json")
 
 
 @router.post("/runs/{run_id}/cancel", response_model=Run, tags=["runs"],
@@ -312,39 +385,59 @@ def abort_run(run_id: str, request: Request, body: OperatorAction | None = None)
     return _operator(run_id, request, "abort", body)
 
 
+# A stream with nothing to send writes a comment this often (proxies drop idle connections) and
+# reads the database once: events that another process wrote reach it that way.
+KEEPALIVE_S = 10.0
+
+
+def _events_since(store: Store, run_id: str, after: int) -> tuple[list[Frame], bool]:
+    """The run's events after ``after`` from the database, and whether the run has finished."""
+    with store.read() as session:
+        run = session.get(RunRow, run_id)
+        finished = run is None or run.status in TERMINAL_STATUSES
+    # Read after the status: an event that finished the run meanwhile is still in the list.
+    events = store.events_after(run_id, after)
+    return [sse_frame(ev.seq, ev.run_id, ev.type, ev.at, ev.data) for ev in events], finished
+
+
 @router.get("/runs/{run_id}/events", tags=["runs"], summary="Server-Sent Events of a run (resumes at Last-Event-ID)",
             response_class=StreamingResponse)
 async def run_events(run_id: str, request: Request,
                      last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None) -> StreamingResponse:
     store, _, _ = _state(request)
-    with store.read() as session:
-        _get_run(session, run_id)
+    await cached_view(request, run_id)  # 404 for an unknown run, before the stream starts
     try:
-        after = int(last_event_id) if last_event_id else 0
+        start = int(last_event_id) if last_event_id else 0
     except ValueError as exc:
         raise ProblemError(422, "Last-Event-ID must be an event id", field="header.Last-Event-ID") from exc
 
     async def stream() -> AsyncIterator[bytes]:
-        nonlocal after
-        idle = 0.0
-        while True:
-            events = store.events_after(run_id, after)
-            for ev in events:
-                after = ev.seq
-                payload = {"seq": ev.seq, "run_id": ev.run_id, "type": ev.type, "at": ev.at, "data": ev.data}
-                yield f"id: {ev.seq}\nevent: {ev.type}\ndata: {json.dumps(payload)}\n\n".encode()
-            with store.read() as session:
-                run = session.get(RunRow, run_id)
-                finished = run is None or run.status in TERMINAL_STATUSES
-            if finished and not events:
-                return
-            if await request.is_disconnected():
-                return
-            await asyncio.sleep(0.1)
-            idle = 0.0 if events else idle + 0.1
-            if idle >= 10.0:
-                idle = 0.0
-                yield b": keep-alive\n\n"
+        after, finished = start, False
+        # Subscribed before the database is read: an event committed in between is in both, and
+        # dropped once by its seq.
+        with store.feed.subscribe(run_id) as sub:
+            frames, finished = await run_in_threadpool(_events_since, store, run_id, after)
+            while True:
+                for frame in frames:
+                    if frame.seq > after:
+                        after = frame.seq
+                        finished = finished or frame.type == FINISHED_EVENT
+                        yield frame.data
+                live = sub.frames_after(after)
+                if live is None:  # the channel dropped some already: read those back
+                    frames, ended = await run_in_threadpool(_events_since, store, run_id, after)
+                    finished = finished or ended
+                    continue
+                if live:
+                    frames = live
+                    continue
+                if finished:
+                    return
+                if not await sub.wait(KEEPALIVE_S):
+                    yield b": keep-alive\n\n"
+                    frames, finished = await run_in_threadpool(_events_since, store, run_id, after)
+                else:
+                    frames = []
 
     return StreamingResponse(stream(), media_type="text/event-stream",
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
@@ -504,7 +597,7 @@ def create_app(settings: OrchestratorSettings | None = None) -> FastAPI:
         handlers.run_view = lambda session, run: run_view(session, run)
         webhooks = WebhookSender(store, settings)
         app.state.store, app.state.handlers, app.state.engine = store, handlers, engine
-        app.state.run_views = RunViewCache()
+        app.state.run_views = RunViewCache(store, engine)
         if settings.engine:
             engine.start()
         webhooks.start()

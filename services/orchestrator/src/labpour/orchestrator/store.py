@@ -12,6 +12,7 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+from labpour.orchestrator.feed import RunFeed, sse_frame
 
 MIGRATIONS_DIR = Path(__file__).with_name("migrations")
 
@@ -146,6 +149,22 @@ class WebhookRow(Base):
     delivered_at: Mapped[str | None] = mapped_column(String(32), nullable=True)
 
 
+_TOUCHED, _EVENTS = "labpour_touched_runs", "labpour_new_events"
+
+
+def _note_run_changes(session: Session, _flush_context: Any) -> None:
+    """After each flush: the runs whose row, steps or events it wrote, and the events it added."""
+    touched: set[str] = session.info.setdefault(_TOUCHED, set())
+    events: list[EventRow] = session.info.setdefault(_EVENTS, [])
+    for obj in chain(session.new, session.dirty, session.deleted):
+        if isinstance(obj, RunRow):
+            touched.add(obj.id)
+        elif isinstance(obj, StepRow | EventRow):
+            touched.add(obj.run_id)
+            if isinstance(obj, EventRow) and obj in session.new:
+                events.append(obj)
+
+
 def default_database_url(state_dir: Path) -> str:
     state_dir.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{(state_dir / 'orchestrator.sqlite3').resolve()}"
@@ -180,16 +199,32 @@ def migrate(engine: Engine) -> None:
 
 
 class Store:
-    """Thin session factory plus the queries more than one module needs."""
+    """Thin session factory plus the queries more than one module needs.
+
+    Every write that changes a run (its row, a step of its journal, one of its events) bumps that
+    run's version once it has committed, and the store-wide ``version``; run views are cached by
+    these versions (labpour.orchestrator.app). The events a write committed go to ``feed``, the
+    SSE streams' fan-out. Both live in this process: one orchestrator process writes a store.
+    """
 
     def __init__(self, url: str) -> None:
         self.url = url
         self.engine = make_engine(url)
         migrate(self.engine)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+        event.listen(self._sessions, "after_flush", _note_run_changes)
         # One writer at a time inside this process keeps SQLite free of busy errors; reads go in parallel.
         self.write_lock = threading.RLock()
-        self.version = 0  # see write()
+        self.version = 0
+        self._run_versions: dict[str, int] = {}
+        self.feed = RunFeed()
+
+    def run_version(self, run_id: str) -> int:
+        return self._run_versions.get(run_id, 0)
+
+    def run_versions(self) -> dict[str, int]:
+        """Every run's version now (a copy; a run absent is at 0)."""
+        return dict(self._run_versions)
 
     @contextmanager
     def read(self) -> Iterator[Session]:
@@ -201,10 +236,17 @@ class Store:
         with self.write_lock, self._sessions() as session:
             with session.begin():
                 yield session
-            # Every change a run view shows comes with an event; bumped after the commit, this
-            # counter versions the cached run views (a view built meanwhile is rebuilt next time).
-            if session.info.pop("events_added", False):
+            # Bumped after the commit: a view built meanwhile carries the older version and is
+            # rebuilt by the next request. Published under the write lock, so in commit order.
+            touched: set[str] = session.info.pop(_TOUCHED, set())
+            events: list[EventRow] = session.info.pop(_EVENTS, [])
+            if touched:
+                for run_id in touched:
+                    self._run_versions[run_id] = self._run_versions.get(run_id, 0) + 1
                 self.version += 1
+            if events:
+                self.feed.publish((ev.run_id, sse_frame(ev.seq, ev.run_id, ev.type, ev.at, ev.data))
+                                  for ev in events if self.feed.listening(ev.run_id))
 
     def close(self) -> None:
         self.engine.dispose()
@@ -213,7 +255,6 @@ class Store:
 
     def add_event(self, session: Session, run_id: str, type_: str, data: dict[str, Any] | None = None) -> None:
         session.add(EventRow(run_id=run_id, type=type_, at=utcnow(), data=json.loads(json.dumps(data or {}))))
-        session.info["events_added"] = True
 
     def events_after(self, run_id: str, after_seq: int) -> list[EventRow]:
         with self.read() as session:

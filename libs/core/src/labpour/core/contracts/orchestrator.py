@@ -75,7 +75,9 @@ class Run(BaseModel):
 
 class RunList(BaseModel):
     runs: list[Run]
-    total: int
+    total: int = Field(description="Runs that match the filters, on every page.")
+    next_cursor: str | None = Field(None, description="Opaque; pass as cursor for the next (older) page; null on "
+                                                      "the last page.")
 
 
 class RunEvent(BaseModel):
