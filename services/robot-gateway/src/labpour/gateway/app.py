@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
 
 from labpour.core.app import create_app as create_service_app
+from labpour.core.conditional import IF_NONE_MATCH, NOT_MODIFIED_RESPONSE, conditional_json, etag_of
 from labpour.core.containers import get_container
 from labpour.core.contracts.gateway import (
     DeviceJob,
@@ -242,18 +243,24 @@ async def execute(body: ExecuteRequest, request: Request,
                         headers={"Location": f"/executions/{ex.id}"})
 
 
-@router.get("/executions/{execution_id}", response_model=Execution, summary="One execution")
-async def get_execution(execution_id: str, request: Request) -> Execution:
+# The two reads below are plain functions: FastAPI runs them in its threadpool, so the event loop
+# never waits on the execution store's SQLite.
+@router.get("/executions/{execution_id}", response_model=Execution, summary="One execution",
+            responses=NOT_MODIFIED_RESPONSE)
+def get_execution(execution_id: str, request: Request,
+                  if_none_match: str | None = Header(None, alias=IF_NONE_MATCH)) -> Response:
+    """Carries an ``ETag``; sent back as ``If-None-Match`` it gets 304 while the execution is unchanged."""
     gw = _gateway(request)
     ex = gw.store.get(execution_id)
     if ex is None:
         raise ProblemError(404, f"no execution {execution_id!r}", field="path.execution_id")
-    return gw.executor.position(ex)
+    body = gw.executor.position(ex).model_dump_json().encode()
+    return conditional_json(body, etag_of(body), if_none_match)
 
 
 @router.get("/executions", summary="Execution by Idempotency-Key, or the latest executions")
-async def list_executions(request: Request, idempotency_key: str | None = Query(None),
-                          limit: int = Query(50, ge=1, le=1000)) -> Any:
+def list_executions(request: Request, idempotency_key: str | None = Query(None),
+                    limit: int = Query(50, ge=1, le=1000)) -> Any:
     gw = _gateway(request)
     if idempotency_key is not None:
         ex = gw.store.by_key(idempotency_key)
@@ -314,6 +321,8 @@ async def reset(request: Request, body: ResetRequest | None = None) -> dict[str,
 
 @router.get("/state", summary="Robot, gripper, held object and every container's liquid")
 async def state(request: Request) -> dict[str, Any]:
+    # No ETag: the state is a live reading (the twin's clock, a bottle warming on the heater), so no
+    # two readings are equal; it is read in the threadpool.
     return await run_in_threadpool(_gateway(request).state)
 
 
