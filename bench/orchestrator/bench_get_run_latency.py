@@ -1,8 +1,16 @@
-"""``GET /runs/{id}`` under 100 concurrent clients: p50/p99 latency and errors.
+"""``GET /runs/{id}`` under concurrent clients, side by side with the kit's ``/health`` and with
+``If-None-Match`` (304), at 20 and 100 clients: requests per second, p50/p99 latency, errors.
 
 The orchestrator runs as its own process (uvicorn, like in the stack) on a fresh store, with the
-cell entered by hand and a queue of runs whose engine is off, so only the API is measured.
-Usage: ``python -m bench.orchestrator.bench_get_run_latency [--clients 100] [--seconds 20]``
+cell entered by hand and a queue of runs whose engine is off, so only the API is measured; the
+polled runs are change media (53 steps). The three targets take turns, ``--rounds`` times
+``--seconds`` each, so a change in the shared machine's load falls on all three alike. The load
+generator is a bare HTTP/1.1 keep-alive client (one connection per client, on 127.0.0.1), so that
+the figures are the server's more than the client library's. ``--source DIR`` serves another
+checkout's orchestrator (e.g. an older commit, unpacked with ``git archive``) for a before/after.
+Figures go to bench/results/orchestrator-get-run.md (``--label`` names another file).
+
+Usage: ``python -m bench.orchestrator.bench_get_run_latency [--clients 20,100] [--seconds 5] [--rounds 3]``
 """
 
 from __future__ import annotations
@@ -15,23 +23,28 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
 
+from bench.orchestrator.common import machine, write_results
 from labpour.core.testing import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
+TARGETS = ("/health", "GET /runs/{id}", "GET /runs/{id} + If-None-Match")
 
 
-def start_orchestrator(state_dir: str) -> tuple[subprocess.Popen[bytes], str]:
+def start_orchestrator(state_dir: str, source: Path | None = None) -> tuple[subprocess.Popen[bytes], str]:
     port = free_port()
     env = dict(os.environ, LABPOUR_ORCHESTRATOR_PORT=str(port), LABPOUR_ORCHESTRATOR_STATE_DIR=state_dir,
                LABPOUR_ORCHESTRATOR_ENGINE="false", LABPOUR_ORCHESTRATOR_LOG_LEVEL="WARNING")
-    proc = subprocess.Popen([sys.executable, "-m", "labpour.orchestrator"], env=env, cwd=ROOT,
+    if source is not None:
+        env["PYTHONPATH"] = os.pathsep.join(str(source / part) for part in ("libs/core/src", "services/orchestrator/src"))
+    proc = subprocess.Popen([sys.executable, "-m", "labpour.orchestrator"], env=env, cwd=source or ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:
             if httpx.get(url + "/ready", timeout=1).status_code == 200:
@@ -44,6 +57,7 @@ def start_orchestrator(state_dir: str) -> tuple[subprocess.Popen[bytes], str]:
 
 
 def stock(url: str, runs: int) -> list[str]:
+    """Enter a flask and queue ``runs`` runs, half change media; return the change-media runs."""
     flask = {"kind": "flask", "container": "Cell_Flask_160mL", "location": "incubator_shelf_1", "contents": "cells",
              "volume_ml": 50.0, "capped": True}
     with httpx.Client(base_url=url, timeout=10) as client:
@@ -52,63 +66,146 @@ def stock(url: str, runs: int) -> list[str]:
         for i in range(runs):
             reply = client.post("/runs", json={"workflow": "change-media" if i % 2 else "analyze-growth"})
             reply.raise_for_status()
-            ids.append(reply.json()["run_id"])
+            if i % 2:
+                ids.append(reply.json()["run_id"])
         return ids
 
 
-async def hammer(url: str, run_ids: list[str], clients: int, seconds: float,
-                 path: str = "/runs/{}") -> tuple[list[float], int, int]:
-    latencies: list[float] = []
-    errors = 0
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, timeout=10, limits=limits) as client:
-        stop = time.monotonic() + seconds
+class Connection:
+    """One keep-alive HTTP/1.1 connection: a GET, its status, its body read to the end."""
 
-        async def one(worker: int) -> None:
-            nonlocal errors
-            i = worker
-            while time.monotonic() < stop:
-                started = time.perf_counter()
-                try:
-                    reply = await client.get(path.format(run_ids[i % len(run_ids)]))
-                    ok = reply.status_code == 200
-                except httpx.HTTPError:
-                    ok = False
-                latencies.append(time.perf_counter() - started)
-                errors += 0 if ok else 1
-                i += clients
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader, self.writer = reader, writer
 
-        await asyncio.gather(*(one(w) for w in range(clients)))
-    return latencies, errors, len(latencies)
+    @classmethod
+    async def open(cls, port: int) -> Connection:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        return cls(reader, writer)
+
+    async def get(self, path: str, headers: str = "") -> tuple[int, bytes, dict[str, str]]:
+        self.writer.write(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{headers}\r\n".encode())
+        head = (await self.reader.readuntil(b"\r\n\r\n")).decode("latin-1")
+        lines = head.split("\r\n")
+        fields = {k.strip().lower(): v.strip() for k, _, v in (line.partition(":") for line in lines[1:] if line)}
+        length = int(fields.get("content-length", "0"))
+        body = await self.reader.readexactly(length) if length else b""
+        return int(lines[0].split(" ", 2)[1]), body, fields
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+@dataclass
+class Tally:
+    latencies: list[float] = field(default_factory=list)
+    errors: int = 0
+    seconds: float = 0.0
+    body_bytes: int = 0  # of one answer
+
+    def line(self, name: str) -> str:
+        ms = sorted(x * 1000 for x in self.latencies) or [0.0]
+        p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
+        return (f"| {name} | {len(self.latencies)} | {len(self.latencies) / self.seconds:.0f} | "
+                f"{statistics.median(ms):.1f} | {p99:.1f} | {ms[-1]:.1f} | {self.errors} |")
+
+    @property
+    def rate(self) -> float:
+        return len(self.latencies) / self.seconds
+
+
+async def hammer(port: int, requests: list[tuple[str, str]], expect: int, clients: int, seconds: float,
+                 tally: Tally) -> None:
+    """``clients`` connections, each sending the next of ``requests`` (path, headers) as soon as it has
+    its answer, for ``seconds``; a status other than ``expect`` counts as an error."""
+    connections = [await Connection.open(port) for _ in range(clients)]
+    stop = time.monotonic() + seconds
+
+    async def one(worker: int, conn: Connection) -> None:
+        i = worker
+        while time.monotonic() < stop:
+            path, headers = requests[i % len(requests)]
+            started = time.perf_counter()
+            try:
+                status, _, _ = await conn.get(path, headers)
+            except (OSError, asyncio.IncompleteReadError, ValueError):
+                status = 0
+                conn.close()
+                conn = connections[worker] = await Connection.open(port)
+            tally.latencies.append(time.perf_counter() - started)
+            tally.errors += status != expect
+            i += clients
+
+    started = time.monotonic()
+    await asyncio.gather(*(one(w, c) for w, c in enumerate(connections)))
+    tally.seconds += time.monotonic() - started
+    for conn in connections:
+        conn.close()
+
+
+async def measure(port: int, run_ids: list[str], clients: int, seconds: float, rounds: int) -> dict[str, Tally]:
+    conn = await Connection.open(port)
+    tags = {}
+    for run_id in run_ids:
+        _, body, fields = await conn.get(f"/runs/{run_id}")
+        tags[run_id] = fields.get("etag")
+    conn.close()
+    size = len(body)
+    plans = {
+        TARGETS[0]: ([("/health", "")], 200),
+        TARGETS[1]: ([(f"/runs/{r}", "") for r in run_ids], 200),
+        TARGETS[2]: ([(f"/runs/{r}", f"If-None-Match: {tags[r]}\r\n") for r in run_ids], 304),
+    }
+    if any(tag is None for tag in tags.values()):  # a server without ETags: the conditional GET is a full one
+        plans[TARGETS[2]] = (plans[TARGETS[2]][0], 200)
+    tallies = {name: Tally() for name in TARGETS}
+    for _ in range(rounds):
+        for name, (requests, expect) in plans.items():
+            await hammer(port, requests, expect, clients, seconds, tallies[name])
+    tallies[TARGETS[1]].body_bytes = size
+    return tallies
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--clients", type=int, default=100)
-    parser.add_argument("--seconds", type=float, default=20.0)
-    parser.add_argument("--runs", type=int, default=20, help="runs in the store (change-media has 53 steps)")
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--clients", default="20,100", help="client counts, comma-separated (at most 200)")
+    parser.add_argument("--seconds", type=float, default=5.0, help="seconds per target and round (at most 60)")
+    parser.add_argument("--rounds", type=int, default=3, help="turns of the three targets (at most 10)")
+    parser.add_argument("--runs", type=int, default=20, help="runs in the store, half change media (53 steps)")
+    parser.add_argument("--source", type=Path, help="serve the orchestrator of this checkout instead")
+    parser.add_argument("--label", default="orchestrator-get-run", help="name of the results file")
     args = parser.parse_args()
+    counts = [int(c) for c in args.clients.split(",")]
+    if max(counts) > 200 or args.seconds > 60 or args.rounds > 10:
+        raise SystemExit("bounded: at most 200 clients, 60 s a turn, 10 rounds")
+    started_on = machine()
+    results: dict[int, dict[str, Tally]] = {}
     with tempfile.TemporaryDirectory() as state_dir:
-        proc, url = start_orchestrator(state_dir)
+        proc, url = start_orchestrator(state_dir, args.source)
+        port = int(url.rsplit(":", 1)[1])
         try:
             ids = stock(url, args.runs)
-            asyncio.run(hammer(url, ids, 10, 1.0))  # warm-up
-            latencies, errors, total = asyncio.run(hammer(url, ids, args.clients, args.seconds))
-            # Baseline in the same run: the kit's /health, which touches nothing.
-            base, base_errors, base_total = asyncio.run(hammer(url, ids, args.clients, args.seconds, "/health"))
+            asyncio.run(measure(port, ids, 10, 0.5, 1))  # warm-up
+            for clients in counts:
+                results[clients] = asyncio.run(measure(port, ids, clients, args.seconds, args.rounds))
         finally:
             proc.terminate()
             proc.wait(10)
-    ms = sorted(x * 1000 for x in latencies)
-    p50 = statistics.median(ms)
-    p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
-    print(f"GET /runs/{{id}}: {args.clients} concurrent clients for {args.seconds:.0f} s, {args.runs} runs in the store")
-    print(f"  requests {total}  ({total / args.seconds:.0f}/s)  errors {errors}")
-    print(f"  latency p50 {p50:.1f} ms  p99 {p99:.1f} ms  max {ms[-1]:.1f} ms")
-    bms = sorted(x * 1000 for x in base)
-    print(f"baseline GET /health, same clients: requests {base_total} ({base_total / args.seconds:.0f}/s) "
-          f"errors {base_errors}  p50 {statistics.median(bms):.1f} ms  p99 {bms[min(len(bms) - 1, int(0.99 * len(bms)))]:.1f} ms")
-    print(f"  GET /runs/{{id}} throughput = {total / max(base_total, 1):.2f} × /health")
+    size = results[counts[0]][TARGETS[1]].body_bytes
+    lines = [f"Orchestrator from {args.source or 'this checkout'}; {args.runs} runs queued (engine off), "
+             f"{len(ids)} change-media runs polled, a view of {size} bytes; the three targets in turn, "
+             f"{args.rounds} × {args.seconds:g} s each.", ""]
+    for clients, tallies in results.items():
+        health, full, conditional = (tallies[t] for t in TARGETS)
+        lines += [f"## {clients} clients", "", "| target | requests | per s | p50 ms | p99 ms | max ms | errors |",
+                  "|---|---|---|---|---|---|---|", *(tallies[t].line(t) for t in TARGETS), "",
+                  f"- `GET /runs/{{id}}` = {full.rate / health.rate:.2f} × `/health`",
+                  f"- with `If-None-Match` (304) = {conditional.rate / full.rate:.2f} × the full response, "
+                  f"{conditional.rate / health.rate:.2f} × `/health`", ""]
+    text = "\n".join(lines)
+    print(text)
+    command = "python -m bench.orchestrator.bench_get_run_latency " + " ".join(sys.argv[1:])
+    path = write_results(args.label, "GET /runs/{id} against the kit's /health", command.strip(), lines, started_on)
+    print(f"written to {path.relative_to(ROOT)}")
 
 
 if __name__ == "__main__":

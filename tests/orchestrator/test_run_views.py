@@ -55,6 +55,12 @@ def test_a_run_view_carries_an_etag_and_answers_304_while_unchanged(tmp_path) ->
         assert client.get(f"/runs/{run_id}", headers={"If-None-Match": cancelled.headers["etag"]}).status_code == 304
         missing = client.get("/runs/run_missing", headers={"If-None-Match": "*"})
         assert missing.status_code == 404 and missing.headers["content-type"].startswith(PROBLEM)
+        # Served from the cache or built, a view gets the kit's request id and is counted under its route.
+        served = client.get(f"/runs/{run_id}", headers={"X-Request-ID": "poll-1"})
+        assert served.headers["x-request-id"] == "poll-1"
+        metrics = client.get("/metrics").text
+        assert 'labpour_http_requests_total{method="GET",route="/runs/{run_id}",status="304"}' in metrics
+        assert 'labpour_http_requests_total{method="GET",route="/runs/{run_id}",status="404"}' in metrics
 
 
 def test_a_run_view_changes_its_etag_with_every_step_the_engine_journals(client: TestClient) -> None:

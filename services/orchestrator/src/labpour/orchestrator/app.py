@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import threading
 from collections import OrderedDict
 from collections.abc import AsyncIterator
@@ -13,6 +14,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
+from fastapi.middleware import Middleware
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
@@ -283,6 +285,33 @@ async def cached_view(request: Request, run_id: str) -> CachedView:
     if view is not None:
         return view
     return await run_in_threadpool(cache.load, run_id)
+
+
+class RunViewFastPath:
+    """Answers ``GET /runs/{id}`` from the view cache before FastAPI routes the request: matching the
+    route and solving its parameters took most of a cached view's time. A miss, and every other
+    request, goes on to the app (whose route builds the view). It sits inside the kit's middleware,
+    so the request id, the metrics (under the route's template) and the log line are the same."""
+
+    PATH = re.compile(r"/runs/([^/]+)")
+
+    def __init__(self, app: Any, fastapi_app: FastAPI) -> None:
+        self.app = app
+        self.fastapi_app = fastapi_app
+        self.route = next(r for r in router.routes
+                          if getattr(r, "path", None) == "/runs/{run_id}" and "GET" in getattr(r, "methods", ()))
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET":
+            match = self.PATH.fullmatch(scope["path"])
+            cache: RunViewCache | None = getattr(self.fastapi_app.state, "run_views", None)
+            view = cache.get(match.group(1)) if match and cache else None
+            if view is not None:
+                scope["route"] = self.route
+                if_none_match = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"if-none-match"), None)
+                await conditional_json(view.body, view.etag, if_none_match)(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
 
 
 # Opaque to clients: base64url of "seq:<n>", the arrival number of the page's last (oldest) run.
@@ -617,9 +646,12 @@ def create_app(settings: OrchestratorSettings | None = None) -> FastAPI:
             session.execute(select(1))
         return None
 
-    return create_service_app(name=SERVICE_NAME, version=__version__, settings=settings, routers=[router],
-                              lifespan=lifespan, readiness=[store_ready],
-                              description="Cell-culture workflows for the LIMS: durable runs on one robot.")
+    app = create_service_app(name=SERVICE_NAME, version=__version__, settings=settings, routers=[router],
+                             lifespan=lifespan, readiness=[store_ready],
+                             description="Cell-culture workflows for the LIMS: durable runs on one robot.")
+    # Appended: the innermost of the app's middleware, inside the kit's.
+    app.user_middleware.append(Middleware(RunViewFastPath, fastapi_app=app))
+    return app
 
 
 __all__ = ["create_app", "IntegrityError"]
