@@ -28,7 +28,7 @@ from pathlib import Path
 
 import httpx
 
-from bench.orchestrator.common import machine, write_results
+from bench.orchestrator.common import machine, source_name, write_results
 from labpour.core.testing import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -76,6 +76,7 @@ class Connection:
 
     def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.reader, self.writer = reader, writer
+        self.received = 0  # bytes of answers, head and body
 
     @classmethod
     async def open(cls, port: int) -> Connection:
@@ -84,11 +85,14 @@ class Connection:
 
     async def get(self, path: str, headers: str = "") -> tuple[int, bytes, dict[str, str]]:
         self.writer.write(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{headers}\r\n".encode())
-        head = (await self.reader.readuntil(b"\r\n\r\n")).decode("latin-1")
+        raw = await self.reader.readuntil(b"\r\n\r\n")
+        self.received += len(raw)
+        head = raw.decode("latin-1")
         lines = head.split("\r\n")
         fields = {k.strip().lower(): v.strip() for k, _, v in (line.partition(":") for line in lines[1:] if line)}
         length = int(fields.get("content-length", "0"))
         body = await self.reader.readexactly(length) if length else b""
+        self.received += length
         return int(lines[0].split(" ", 2)[1]), body, fields
 
     def close(self) -> None:
@@ -101,12 +105,14 @@ class Tally:
     errors: int = 0
     seconds: float = 0.0
     body_bytes: int = 0  # of one answer
+    received: int = 0  # bytes of all answers, heads and bodies
 
     def line(self, name: str) -> str:
         ms = sorted(x * 1000 for x in self.latencies) or [0.0]
         p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
         return (f"| {name} | {len(self.latencies)} | {len(self.latencies) / self.seconds:.0f} | "
-                f"{statistics.median(ms):.1f} | {p99:.1f} | {ms[-1]:.1f} | {self.errors} |")
+                f"{statistics.median(ms):.1f} | {p99:.1f} | {ms[-1]:.1f} | {self.errors} | "
+                f"{self.received / max(len(self.latencies), 1):.0f} |")
 
     @property
     def rate(self) -> float:
@@ -139,6 +145,7 @@ async def hammer(port: int, requests: list[tuple[str, str]], expect: int, client
     await asyncio.gather(*(one(w, c) for w, c in enumerate(connections)))
     tally.seconds += time.monotonic() - started
     for conn in connections:
+        tally.received += conn.received
         conn.close()
 
 
@@ -172,6 +179,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="turns of the three targets (at most 10)")
     parser.add_argument("--runs", type=int, default=20, help="runs in the store, half change media (53 steps)")
     parser.add_argument("--source", type=Path, help="serve the orchestrator of this checkout instead")
+    parser.add_argument("--source-commit", default="", help="the commit --source was taken from, for the results")
     parser.add_argument("--label", default="orchestrator-get-run", help="name of the results file")
     args = parser.parse_args()
     counts = [int(c) for c in args.clients.split(",")]
@@ -191,13 +199,14 @@ def main() -> None:
             proc.terminate()
             proc.wait(10)
     size = results[counts[0]][TARGETS[1]].body_bytes
-    lines = [f"Orchestrator from {args.source or 'this checkout'}; {args.runs} runs queued (engine off), "
+    lines = [f"Orchestrator from {source_name(args)}; {args.runs} runs queued (engine off), "
              f"{len(ids)} change-media runs polled, a view of {size} bytes; the three targets in turn, "
              f"{args.rounds} × {args.seconds:g} s each.", ""]
     for clients, tallies in results.items():
         health, full, conditional = (tallies[t] for t in TARGETS)
-        lines += [f"## {clients} clients", "", "| target | requests | per s | p50 ms | p99 ms | max ms | errors |",
-                  "|---|---|---|---|---|---|---|", *(tallies[t].line(t) for t in TARGETS), "",
+        lines += [f"## {clients} clients", "",
+                  "| target | requests | per s | p50 ms | p99 ms | max ms | errors | bytes per answer |",
+                  "|---|---|---|---|---|---|---|---|", *(tallies[t].line(t) for t in TARGETS), "",
                   f"- `GET /runs/{{id}}` = {full.rate / health.rate:.2f} × `/health`",
                   f"- with `If-None-Match` (304) = {conditional.rate / full.rate:.2f} × the full response, "
                   f"{conditional.rate / health.rate:.2f} × `/health`", ""]

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import httpx
 
-from bench.orchestrator.common import OUT, TERMINAL, Lims, cpu_seconds, machine, write_results
+from bench.orchestrator.common import OUT, TERMINAL, Lims, cpu_seconds, machine, source_name, write_results
 from labpour.core.stack import REPO_ROOT
 from labpour.orchestrator.demo import demo_stack
 
@@ -39,9 +39,10 @@ class Outcome:
     wall_s: float
     client_cpu_s: float
 
-    def line(self, one: Outcome) -> str:
+    def line(self, baseline_cpu_s: float) -> str:
         return (f"| {self.subscribers} | {self.status} | {self.events} | {self.complete} / {self.subscribers} | "
-                f"{self.wall_s:.1f} | {self.cpu_s:.2f} | {self.cpu_s / one.cpu_s:.2f} | {self.client_cpu_s:.2f} |")
+                f"{self.wall_s:.1f} | {self.cpu_s:.2f} | {self.cpu_s / baseline_cpu_s:.2f} | "
+                f"{1000 * self.cpu_s / max(self.events, 1):.1f} | {self.client_cpu_s:.2f} |")
 
 
 async def follow(url: str, run_id: str, subscribers: int, timeout_s: float) -> list[list[tuple[int, str]]]:
@@ -80,10 +81,13 @@ def one_run(lims: Lims, url: str, pid: int, workflow: str, subscribers: int, tim
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--subscribers", default="1,50", help="subscriber counts, comma-separated (at most 200)")
+    parser.add_argument("--subscribers", default="1,50,1",
+                        help="subscriber counts, one run each, comma-separated (at most 200); the runs with the "
+                             "fewest are the baseline")
     parser.add_argument("--workflow", default="change-media")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds one run may take")
     parser.add_argument("--source", type=Path, help="serve the orchestrator of this checkout instead")
+    parser.add_argument("--source-commit", default="", help="the commit --source was taken from, for the results")
     parser.add_argument("--label", default="orchestrator-run-events", help="name of the results file")
     args = parser.parse_args()
     counts = [int(c) for c in args.subscribers.split(",")]
@@ -107,14 +111,17 @@ def main() -> None:
             print(f"{subscribers} subscribers: {outcomes[-1]}", flush=True)
     finally:
         stack.down()
-    one = outcomes[0]
-    lines = [f"Orchestrator from {args.source or 'this checkout'}; one `{args.workflow}` run per row on the twin at "
-             "max speed, every subscriber following its SSE stream from the POST to the run's end. CPU: the "
-             "orchestrator process's user + system seconds over that time (it also drives the run); the "
-             "clients' CPU is the benchmark process's.", "",
+    fewest = min(counts)
+    baseline = [o.cpu_s for o in outcomes if o.subscribers == fewest]
+    baseline_cpu_s = sum(baseline) / len(baseline)
+    lines = [f"Orchestrator from {source_name(args)}; one `{args.workflow}` run per row, in this order, on the twin "
+             "at max speed, every subscriber following its SSE stream from the POST to the run's end. CPU: the "
+             "orchestrator process's user + system seconds over that time (it also drives the run, which costs "
+             "the most); the clients' CPU is the benchmark process's.", "",
              "| subscribers | run | events | got every event in order | wall s | orchestrator CPU s | "
-             f"× the run with {one.subscribers} | clients' CPU s |",
-             "|---|---|---|---|---|---|---|---|", *(o.line(one) for o in outcomes), ""]
+             f"× the runs with {fewest} (mean {baseline_cpu_s:.2f} s) | orchestrator CPU ms per event | "
+             "clients' CPU s |",
+             "|---|---|---|---|---|---|---|---|---|", *(o.line(baseline_cpu_s) for o in outcomes), ""]
     text = "\n".join(lines)
     print(text)
     command = "python -m bench.orchestrator.bench_run_events " + " ".join(sys.argv[1:])

@@ -108,3 +108,10 @@ def cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of a process so far (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def source_name(args: Any) -> str:
+    """Where a benchmark's orchestrator came from: this checkout, or ``--source`` (``--source-commit``)."""
+    if args.source is None:
+        return "this checkout"
+    return f"{args.source}" + (f" (commit {args.source_commit})" if args.source_commit else "")
