@@ -7,13 +7,9 @@ sockets bind a loopback address of their own (127.x.y.z), which leaves 127.0.0.1
 
 from __future__ import annotations
 
-import contextlib
 import os
-import random
 import socket
 import struct
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,87 +21,17 @@ import pytest
 from labpour.gateway import rtde
 from labpour.gateway.rtde import RTDEMessage as M
 from labpour.gateway.rtde import recv_exact
+from tests.gateway.live import LiveGateway, live_gateway
+from tests.gateway.live import wait_idle as _wait_idle
 
 dashboard_client = pytest.importorskip("dashboard_client")
 rtde_receive = pytest.importorskip("rtde_receive")
-
-
-def _free_port(host: str) -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-class LiveGateway:
-    def __init__(self, ur_host: str, ports: dict[str, int], http: str, programs: Path,
-                 process: subprocess.Popen[bytes]) -> None:
-        self.ur_host, self.ports, self.http, self.programs = ur_host, ports, http, programs
-        self.process = process
-
-    def state(self) -> dict[str, Any]:
-        return httpx.get(f"{self.http}/state", timeout=10).json()  # type: ignore[no-any-return]
-
-
-@contextlib.contextmanager
-def live_gateway(state_dir: Path, speed_factor: str) -> Iterator[LiveGateway]:
-    for _ in range(20):
-        ur_host = f"127.{random.randint(1, 254)}.{random.randint(1, 254)}.{random.randint(2, 254)}"
-        try:
-            with socket.socket() as s:
-                s.bind((ur_host, 30004))
-            break
-        except OSError:
-            continue
-    ports = {"dashboard": _free_port(ur_host), "primary": _free_port(ur_host), "secondary": _free_port(ur_host),
-             "realtime": _free_port(ur_host), "rtde": 30004}
-    http_port = _free_port("127.0.0.1")
-    env = dict(os.environ, LABPOUR_GATEWAY_HOST="127.0.0.1", LABPOUR_GATEWAY_PORT=str(http_port),
-               LABPOUR_GATEWAY_STATE_DIR=str(state_dir), LABPOUR_GATEWAY_SPEED_FACTOR=speed_factor,
-               LABPOUR_GATEWAY_UR_BIND_HOST=ur_host, LABPOUR_GATEWAY_LOG_LEVEL="WARNING",
-               LABPOUR_GATEWAY_DASHBOARD_PORT=str(ports["dashboard"]),
-               LABPOUR_GATEWAY_PRIMARY_PORT=str(ports["primary"]),
-               LABPOUR_GATEWAY_SECONDARY_PORT=str(ports["secondary"]),
-               LABPOUR_GATEWAY_REALTIME_PORT=str(ports["realtime"]), LABPOUR_GATEWAY_RTDE_PORT="30004")
-    proc = subprocess.Popen([sys.executable, "-m", "labpour.gateway"], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    http = f"http://127.0.0.1:{http_port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"gateway exited: {proc.stderr.read().decode()[-2000:]}")  # type: ignore[union-attr]
-            try:
-                if httpx.get(f"{http}/ready", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("gateway did not become ready")
-            time.sleep(0.2)
-        yield LiveGateway(ur_host, ports, http, state_dir / "programs", proc)
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @pytest.fixture(scope="module")
 def gateway(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveGateway]:
     with live_gateway(tmp_path_factory.mktemp("gateway-state"), "1") as gw:
         yield gw
-
-
-def _wait_idle(gw: LiveGateway, timeout_s: float = 30) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        state = gw.state()
-        if not state["robot"]["program_running"]:
-            return state
-        time.sleep(0.05)
-    raise AssertionError("program still running")
 
 
 def test_rtde_receive_interface_reads_the_twins_joints_and_tcp_pose(gateway: LiveGateway) -> None:

@@ -46,6 +46,10 @@ class ProgramRunner:
     def running(self) -> bool:
         return self.current is not None and not self.current.done.is_set()
 
+    def report(self, kind: str, text: str) -> None:
+        """A controller message (runtime exception, text) to the log and the primary-interface listeners."""
+        self._emit(kind, text)
+
     def _emit(self, kind: str, text: str) -> None:
         self.messages.append(text)
         del self.messages[:-200]

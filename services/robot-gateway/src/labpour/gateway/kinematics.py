@@ -68,8 +68,18 @@ def pose_to_se3(pose: list[float] | np.ndarray) -> pin.SE3:
     return pin.SE3(pin.exp3(np.asarray(pose[3:6], dtype=float)), np.asarray(pose[:3], dtype=float))
 
 
+HALF_TURN_TOLERANCE_RAD = 1e-6
+
+
 def se3_to_pose(m: pin.SE3) -> list[float]:
+    """[x, y, z, rx, ry, rz]; a half-turn's rotation vector, whose sign is arbitrary, has its first non-zero
+    component positive, so one orientation is always reported the same (clients compare poses by component)."""
     rv = pin.log3(m.rotation)
+    angle = float(np.linalg.norm(rv))
+    if angle > math.pi - HALF_TURN_TOLERANCE_RAD:
+        first = next((float(c) for c in rv if abs(c) > 1e-9), 0.0)
+        if first < 0:
+            rv = -rv
     t = m.translation
     return [float(t[0]), float(t[1]), float(t[2]), float(rv[0]), float(rv[1]), float(rv[2])]
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,6 +106,12 @@ class Robot:
         self.digital_out = [False] * 8
         self.digital_in = [False] * 8
         self.tool_out = [False] * 2
+        self.analog_out = [0.0, 0.0]  # standard analog outputs (V)
+        self.analog_in = [0.0, 0.0]  # standard analog inputs (V): nothing in the cell drives them
+        self.payload_kg = 0.0
+        self.payload_cog = [0.0, 0.0, 0.0]
+        self.teach_mode = False  # freedrive: the twin has no hand to guide it, the arm holds still
+        self.input_written_at: dict[str, float] = {}  # RTDE input name → wall time of its last data package
         self.gripper = Gripper()
         self.workspace = workspace or Workspace()
         self.collision_check: CollisionCheck | None = None
@@ -187,6 +193,7 @@ class Robot:
                 "robot_mode": self.robot_mode, "safety_mode": self.safety_mode,
                 "digital_out": list(self.digital_out), "digital_in": list(self.digital_in),
                 "tool_out": list(self.tool_out), "gripper_mm": self.gripper.opening_mm,
+                "analog_out": list(self.analog_out), "analog_in": list(self.analog_in),
             }
 
     # ---- safety ---------------------------------------------------------------------------
@@ -309,6 +316,11 @@ class Robot:
         (a smooth joint-space cross-fade), so the arm rounds the corner without stopping. Anything but
         another move finishes the pending one first (``flush``).
         """
+        for _ in self.path_steps(path, blend_radius_m):
+            pass
+
+    def path_steps(self, path: list[np.ndarray], blend_radius_m: float = 0.0) -> Iterator[None]:
+        """``run_path`` one 2 ms step per iteration (for a controller loop that does more between steps)."""
         self.ensure_can_move()
         if self._pending:
             path = self._blend(self._pending, path)
@@ -317,9 +329,13 @@ class Robot:
         self.validate_path(path)
         for q in path[:len(path) - keep]:
             self.step_to(q, validated=True)
+            yield
         if keep:
             self._pending = path[len(path) - keep:]
             return
+        self.come_to_rest()
+
+    def come_to_rest(self) -> None:
         with self.lock:
             self.qd = np.zeros(6)
             self.qd_target = np.zeros(6)
@@ -348,14 +364,16 @@ class Robot:
 
     def flush(self) -> None:
         """Finish a move left pending for blending."""
+        for _ in self.flush_steps():
+            pass
+
+    def flush_steps(self) -> Iterator[None]:
         if self._pending:
             rest, self._pending = self._pending, []
             for q in rest:
                 self.step_to(q, validated=True)
-            with self.lock:
-                self.qd = np.zeros(6)
-                self.qd_target = np.zeros(6)
-            self.refresh()
+                yield
+            self.come_to_rest()
 
     @property
     def plan_start(self) -> np.ndarray:

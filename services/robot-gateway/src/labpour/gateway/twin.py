@@ -98,7 +98,7 @@ class Twin:
                 "program_running": self.runner.running, "gripper_position_mm": round(snap["gripper_mm"], 3),
                 "held_object": held, "speed_factor": "max" if self.robot.speed_factor is None
                 else str(self.robot.speed_factor),
-                "digital_out": snap["digital_out"],
+                "digital_out": snap["digital_out"], "tool_digital_out": snap["tool_out"],
             },
             "objects": objects,
             "devices": self.devices_state(),

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from labpour.core.contracts.gateway import DeviceJob, EmptyJob, PickPlaceJob, PourJob, ScriptJob
-from labpour.gateway import rtde
+from labpour.gateway import primary, rtde
 from labpour.gateway.cell import CellError
 from labpour.gateway.motion import TwinError
 from labpour.gateway.rtde import RTDEMessage
@@ -133,16 +133,15 @@ class URBackend:
             if not chunk:
                 return
             buffer += chunk
-            while len(buffer) >= 5:
-                (length,) = struct.unpack_from(">i", buffer)
-                if length < 5 or len(buffer) < length:
-                    break
-                message, buffer = buffer[:length], buffer[length:]
-                if message[4] == 20 and len(message) >= 15 and message[14] == 10:  # runtime exception
-                    line, column = struct.unpack_from(">ii", message, 15)
-                    text = message[23:].decode("utf-8", "replace")
+            try:
+                messages, buffer = primary.split_messages(buffer)
+            except ValueError:
+                return
+            for kind, payload in messages:
+                error = primary.read_runtime_exception(kind, payload)
+                if error is not None:
                     with self._errors_lock:
-                        self.errors.append((text, line, column))
+                        self.errors.append(error)
 
     def close(self) -> None:
         self.rtde.close()

@@ -19,10 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from labpour.gateway import rtde
+from labpour.gateway import primary, rtde
 from labpour.gateway.controller import ProgramRunner
 from labpour.gateway.robot import ROBOT_MODES, SAFETY_MODES, Robot
 from labpour.gateway.rtde import RTDEMessage
+from labpour.gateway.rtde_control import is_rtde_control_script, start_rtde_control
 from labpour.gateway.urscript import ScriptError
 
 log = logging.getLogger("labpour.gateway.sockets")
@@ -181,40 +182,34 @@ def _set_pause(robot: Robot, paused: bool) -> None:
 
 # ---- primary / secondary: URScript in, robot state out ------------------------------------------
 
-def _subpackage(kind: int, payload: bytes) -> bytes:
-    return struct.pack(">iB", len(payload) + 5, kind) + payload
-
-
 def robot_state_message(robot: Robot, runner: ProgramRunner) -> bytes:
     s = robot.snapshot()
-    mode_data = struct.pack(
-        ">Q???????BBdddB", int(s["time"] * 1000), False, True, s["robot_mode"] in ("IDLE", "RUNNING"), False,
-        s["safety_mode"] == "PROTECTIVE_STOP", runner.running, runner.paused, ROBOT_MODES[s["robot_mode"]], 0,
-        1.0, 1.0, 1.0, 0)
-    joints = b"".join(
-        struct.pack(">dddffffB", s["q"][i], s["q_target"][i], s["qd"][i], 0.0, 48.0, 35.0, 0.0, 253)
-        for i in range(6))
-    cart = struct.pack(">12d", *s["tcp_pose"], *s["tcp_offset"])
-    body = _subpackage(0, mode_data) + _subpackage(1, joints) + _subpackage(4, cart)
-    return struct.pack(">iB", len(body) + 5, 16) + body
+    mode = primary.RobotModeData(
+        timestamp_ms=int(s["time"] * 1000),
+        # The twin's controller drives an arm (the simulated one), not URSim's simulation mode: a client that
+        # refuses to move a robot it thinks is not connected (python-urx) moves the twin.
+        real_robot_connected=True, real_robot_enabled=True,
+        power_on=s["robot_mode"] in ("IDLE", "RUNNING"), emergency_stopped=False,
+        protective_stopped=s["safety_mode"] == "PROTECTIVE_STOP", program_running=runner.running,
+        program_paused=runner.paused, robot_mode=ROBOT_MODES[s["robot_mode"]])
+    board = primary.MasterBoardData(
+        digital_input_bits=_bits(s["digital_in"]), digital_output_bits=_bits(s["digital_out"]) | _bits(s["tool_out"]) << 16,
+        analog_inputs=tuple(s["analog_in"]), analog_outputs=tuple(s["analog_out"]),
+        safety_mode=SAFETY_MODES[s["safety_mode"]])
+    return primary.robot_state(
+        mode.pack(), primary.joint_data(list(s["q"]), list(s["q_target"]), list(s["qd"])), board.pack(),
+        primary.cartesian_info(s["tcp_pose"], s["tcp_offset"]))
 
 
 def version_message() -> bytes:
-    name = b"URControl"
-    major, minor, bugfix, build = CONTROLLER_VERSION
-    payload = (struct.pack(">QbB", int(time.time() * 1000), -2, 3) + struct.pack(">B", len(name)) + name
-               + struct.pack(">BBii", major, minor, bugfix, build) + b"Mar 09 2021, 10:00:00")
-    return struct.pack(">iB", len(payload) + 5, 20) + payload
+    return primary.version_message("URControl", CONTROLLER_VERSION, "Mar 09 2021, 10:00:00")
 
 
 def text_message(kind: str, text: str, line: int = 0, column: int = 0) -> bytes:
-    """Robot message (type 20): runtime exception (sub-type 10) or text message (0)."""
-    data = text.encode("utf-8", "replace")[:1000]
+    """Robot message: a runtime exception with its line and column, or a text message."""
     if kind == "runtime_exception":
-        payload = struct.pack(">QbBii", int(time.time() * 1000), -2, 10, line, column) + data
-    else:
-        payload = struct.pack(">QbB", int(time.time() * 1000), -2, 0) + data
-    return struct.pack(">iB", len(payload) + 5, 20) + payload
+        return primary.runtime_exception(text, line, column)
+    return primary.text_message(text)
 
 
 _OPEN = re.compile(r"^\s*(def|sec|thread|if|while)\b")
@@ -245,46 +240,52 @@ class ScriptAccumulator:
 
 
 class ScriptStateHandler(socketserver.BaseRequestHandler):
-    """30001/30002: version message on connect, robot state at 10 Hz, URScript text accepted."""
+    """30001/30002: version message on connect, robot state at 10 Hz, URScript text accepted.
+
+    Every message on a connection goes through ``send``, under one lock, so messages from the state
+    ticker, the program's runtime exceptions and the real-time writer never interleave.
+    """
 
     server: _Server
-    send_state = True
+    state_period_s: float | None = 0.1  # robot-state messages; None: this port streams something else
+    forward_messages = True  # the version message on connect, runtime exceptions and text messages of programs
+
+    def setup(self) -> None:
+        self.send_lock = threading.Lock()
+        self.closed = threading.Event()
+
+    def send(self, data: bytes) -> None:
+        with self.send_lock:
+            try:
+                self.request.sendall(data)
+            except OSError:
+                self.closed.set()
+
+    def on_message(self, kind: str, text: str) -> None:
+        line = col = 0
+        m = re.search(r"\(line (\d+), column (\d+)\)", text)
+        if m:
+            line, col = int(m.group(1)), int(m.group(2))
+        self.send(text_message(kind, text, line, col))
+
+    def stream(self) -> None:
+        ctx = self.server.twin
+        while not self.closed.is_set() and not ctx.stopping.is_set():
+            self.send(robot_state_message(ctx.robot, ctx.runner))
+            self.closed.wait(self.state_period_s)
 
     def handle(self) -> None:
         ctx = self.server.twin
         sock: socket.socket = self.request
-        send_lock = threading.Lock()
-        closed = threading.Event()
-
-        def send(data: bytes) -> None:
-            with send_lock:
-                try:
-                    sock.sendall(data)
-                except OSError:
-                    closed.set()
-
-        def on_message(kind: str, text: str) -> None:
-            line = col = 0
-            m = re.search(r"\(line (\d+), column (\d+)\)", text)
-            if m:
-                line, col = int(m.group(1)), int(m.group(2))
-            send(text_message(kind, text, line, col))
-
-        def state_loop() -> None:
-            while not closed.is_set() and not ctx.stopping.is_set():
-                send(robot_state_message(ctx.robot, ctx.runner))
-                closed.wait(0.1)
-
-        send(version_message())
-        ctx.runner.on_message.append(on_message)
-        ticker = threading.Thread(target=state_loop, daemon=True)
-        if self.send_state:
-            ticker.start()
+        if self.forward_messages:
+            self.send(version_message())
+            ctx.runner.on_message.append(self.on_message)
+        threading.Thread(target=self.stream, daemon=True).start()
         acc = ScriptAccumulator()
         buffer = b""
         sock.settimeout(0.5)
         try:
-            while not closed.is_set() and not ctx.stopping.is_set():
+            while not self.closed.is_set() and not ctx.stopping.is_set():
                 try:
                     chunk = sock.recv(65536)
                 except TimeoutError:
@@ -306,17 +307,25 @@ class ScriptStateHandler(socketserver.BaseRequestHandler):
                         return
                     program = acc.feed(text)
                     if program is not None:
-                        try:
-                            if program.lstrip().startswith("sec "):
-                                ctx.runner.run_secondary(program)
-                            else:
-                                ctx.runner.start_script(program)
-                        except ScriptError as exc:
-                            on_message("runtime_exception", str(exc))
+                        self.start_program(program)
         finally:
-            closed.set()
-            if on_message in ctx.runner.on_message:
-                ctx.runner.on_message.remove(on_message)
+            self.closed.set()
+            if self.on_message in ctx.runner.on_message:
+                ctx.runner.on_message.remove(self.on_message)
+
+    def start_program(self, program: str) -> None:
+        ctx = self.server.twin
+        try:
+            if is_rtde_control_script(program):
+                start_rtde_control(ctx.robot, ctx.runner, program)
+            elif program.lstrip().startswith("sec "):
+                ctx.runner.run_secondary(program)
+            else:
+                ctx.runner.start_script(program)
+        except ScriptError as exc:  # to every primary/secondary client, as the controller reports it
+            ctx.runner.report("runtime_exception", str(exc))
+        except RecursionError:  # a program nested deeper than the parser follows
+            ctx.runner.report("runtime_exception", "program nested too deeply (line 1, column 1)")
 
 
 # ---- real-time 30003 -------------------------------------------------------------------------------
@@ -336,46 +345,35 @@ def realtime_packet(robot: Robot, runner: ProgramRunner) -> bytes:
     v[61:67] = s["tcp_speed"]
     v[73:79] = s["target_tcp_pose"]
     v[79:85] = s["tcp_speed"]
-    v[85] = sum(1 << i for i, b in enumerate(s["digital_in"]) if b)
+    v[85] = _bits(s["digital_in"])
     v[86:92] = 35.0
     v[94] = ROBOT_MODES[s["robot_mode"]]
-    v[95:101] = 253  # JOINT_RUNNING_MODE
+    v[95:101] = primary.JOINT_RUNNING_MODE
     v[101] = SAFETY_MODES[s["safety_mode"]]
     v[117] = 1.0  # speed scaling
-    v[130] = sum(1 << i for i, b in enumerate(s["digital_out"]) if b)
+    v[130] = _bits(s["digital_out"])
     v[131] = 2.0 if runner.running else 1.0  # program state: 1 stopped, 2 playing
     return struct.pack(">i", 4 + 8 * REALTIME_DOUBLES) + v.astype(">f8").tobytes()
 
 
 class RealtimeHandler(ScriptStateHandler):
-    """30003: the fixed-layout packet at 500 Hz; URScript text accepted as on 30002."""
+    """30003: the fixed-layout packet at 500 Hz; URScript text accepted as on 30002. As on a UR controller
+    the stream carries nothing else (no version message, no program messages): 1220-byte packets only."""
 
-    send_state = False
+    forward_messages = False
 
-    def setup(self) -> None:
+    def stream(self) -> None:
         ctx = self.server.twin
-        sock: socket.socket = self.request
-        self._done = threading.Event()
-
-        def loop() -> None:
-            period = 0.002
-            due = time.perf_counter()
-            while not self._done.is_set() and not ctx.stopping.is_set():
-                try:
-                    sock.sendall(realtime_packet(ctx.robot, ctx.runner))
-                except OSError:
-                    return
-                due += period
-                delay = due - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-                else:
-                    due = time.perf_counter()
-
-        threading.Thread(target=loop, daemon=True).start()
-
-    def finish(self) -> None:
-        self._done.set()
+        period = 0.002
+        due = time.perf_counter()
+        while not self.closed.is_set() and not ctx.stopping.is_set():
+            self.send(realtime_packet(ctx.robot, ctx.runner))
+            due += period
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                due = time.perf_counter()
 
 
 # ---- RTDE 30004 ------------------------------------------------------------------------------------
@@ -432,8 +430,10 @@ def _rtde_outputs() -> dict[str, tuple[str, Callable[[dict[str, Any], Robot, Any
                               | (2 if c.running else 0) | 8),
         "safety_status_bits": ("UINT32", lambda s, r, c: 1 | (4 if s["safety_mode"] == "PROTECTIVE_STOP" else 0)),
         "analog_io_types": ("UINT32", lambda s, r, c: 0),
-        "standard_analog_input0": ("DOUBLE", zero), "standard_analog_input1": ("DOUBLE", zero),
-        "standard_analog_output0": ("DOUBLE", zero), "standard_analog_output1": ("DOUBLE", zero),
+        "standard_analog_input0": ("DOUBLE", lambda s, r, c: s["analog_in"][0]),
+        "standard_analog_input1": ("DOUBLE", lambda s, r, c: s["analog_in"][1]),
+        "standard_analog_output0": ("DOUBLE", lambda s, r, c: s["analog_out"][0]),
+        "standard_analog_output1": ("DOUBLE", lambda s, r, c: s["analog_out"][1]),
         "io_current": ("DOUBLE", zero),
         "euromap67_input_bits": ("UINT32", lambda s, r, c: 0), "euromap67_output_bits": ("UINT32", lambda s, r, c: 0),
         "euromap67_24V_voltage": ("DOUBLE", zero), "euromap67_24V_current": ("DOUBLE", zero),
@@ -453,8 +453,8 @@ def _rtde_outputs() -> dict[str, tuple[str, Callable[[dict[str, Any], Robot, Any
                                                                         for i in range(32)])),
         "input_bit_registers32_to_63": ("UINT32", lambda s, r, c: _bits([r.registers["input_bit"].get(i, False)
                                                                          for i in range(32, 64)])),
-        "payload": ("DOUBLE", lambda s, r, c: 1.0),
-        "payload_cog": ("VECTOR3D", lambda s, r, c: [0.0, 0.0, 0.05]),
+        "payload": ("DOUBLE", lambda s, r, c: r.payload_kg),
+        "payload_cog": ("VECTOR3D", lambda s, r, c: list(r.payload_cog)),
         "payload_inertia": ("VECTOR6D", z6),
         "script_control_line": ("UINT32", lambda s, r, c: 0),
         "ft_raw_wrench": ("VECTOR6D", z6),
@@ -625,12 +625,22 @@ class RTDEHandler(socketserver.BaseRequestHandler):
             width = {"VECTOR6D": 6, "VECTOR3D": 3}.get(t, 1)
             flat[n] = values[i] if width == 1 else list(values[i:i + width])
             i += width
+        now = time.perf_counter()
         with robot.lock:
-            mask = flat.get("standard_digital_output_mask")
-            if mask is not None and "standard_digital_output" in flat:
-                for bit in range(8):
-                    if mask & (1 << bit):
-                        robot.digital_out[bit] = bool(flat["standard_digital_output"] & (1 << bit))
+            for n in names:
+                robot.input_written_at[n] = now
+            for prefix, outputs in (("standard", robot.digital_out), ("tool", robot.tool_out)):
+                mask = flat.get(f"{prefix}_digital_output_mask")
+                if mask is not None and f"{prefix}_digital_output" in flat:
+                    for bit in range(len(outputs)):
+                        if mask & (1 << bit):
+                            outputs[bit] = bool(flat[f"{prefix}_digital_output"] & (1 << bit))
+            mask = flat.get("standard_analog_output_mask")
+            if mask is not None:
+                for i in range(2):
+                    if mask & (1 << i) and f"standard_analog_output_{i}" in flat:
+                        # RTDE sends analog outputs as a fraction of the range (0-1): 0-10 V here
+                        robot.analog_out[i] = float(flat[f"standard_analog_output_{i}"]) * 10.0
             for n, v in flat.items():
                 m = re.fullmatch(r"input_(int|double|bit)_register_(\d+)", n)
                 if m:

@@ -1,0 +1,326 @@
+"""Robot code people already have, run against the twin: ur_rtde's control, receive and IO interfaces and
+python-urx, on UR's own port numbers; and the framing of the real-time stream under concurrent senders."""
+
+from __future__ import annotations
+
+import socket
+import struct
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from labpour.gateway import primary
+from labpour.gateway.kinematics import pose_to_se3
+from labpour.gateway.rtde import recv_exact
+from tests.gateway.live import LiveGateway, live_gateway, wait_idle
+
+rtde_control = pytest.importorskip("rtde_control")
+rtde_receive = pytest.importorskip("rtde_receive")
+rtde_io = pytest.importorskip("rtde_io")
+urrobot = pytest.importorskip("urx.urrobot")
+
+SPEED_FACTOR = "4"
+
+
+@pytest.fixture(scope="module")
+def twin(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveGateway]:
+    with live_gateway(tmp_path_factory.mktemp("ur-clients"), SPEED_FACTOR, standard_ports=True) as gw:
+        yield gw
+
+
+def until(condition: Callable[[], Any], timeout_s: float = 10.0, what: str = "condition") -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise AssertionError(f"{what} not reached within {timeout_s} s")
+
+
+def close(a: list[float], b: list[float], tol: float = 1e-5) -> bool:
+    return max(abs(x - y) for x, y in zip(a, b, strict=True)) < tol
+
+
+def same_pose(a: list[float], b: list[float], tol: float = 1e-4) -> bool:
+    """Same position and orientation (a rotation vector near a half turn may come with either sign)."""
+    ma, mb = pose_to_se3(a), pose_to_se3(b)
+    turned = float(np.linalg.norm(pin.log3(ma.rotation.T @ mb.rotation)))
+    return bool(np.linalg.norm(ma.translation - mb.translation) < tol and turned < tol)
+
+
+class MessageLog:
+    """Robot messages from the primary interface, read in the background."""
+
+    def __init__(self, gw: LiveGateway) -> None:
+        self.sock = socket.create_connection((gw.ur_host, gw.ports["primary"]), timeout=5)
+        self.buffer = b""
+        # The first robot-state message comes after the connection listens for program messages.
+        kind = None
+        while kind != primary.MessageType.ROBOT_STATE:
+            length, kind = struct.unpack(">iB", recv_exact(self.sock, 5))
+            recv_exact(self.sock, length - 5)
+
+    def runtime_exceptions(self) -> list[tuple[str, int, int]]:
+        self.sock.settimeout(0.05)
+        try:
+            while True:
+                chunk = self.sock.recv(65536)
+                if not chunk:
+                    break
+                self.buffer += chunk
+        except TimeoutError:
+            pass
+        messages, self.buffer = primary.split_messages(self.buffer)
+        return [e for kind, body in messages if (e := primary.read_runtime_exception(kind, body)) is not None]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+# ---- real-time stream ------------------------------------------------------------------------------------
+
+def test_realtime_stream_is_only_1220_byte_packets_under_concurrent_senders(twin: LiveGateway) -> None:
+    with socket.create_connection((twin.ur_host, twin.ports["realtime"]), timeout=5) as s:
+        # Other senders on the same connection and the controller: programs with text, a runtime error,
+        # a syntax error, and state streams on other ports, while 10 s of packets are read.
+        with socket.create_connection((twin.ur_host, twin.ports["primary"]), timeout=5) as other:
+            frames = 0
+            started = time.monotonic()
+            sent = 0
+            while time.monotonic() - started < 10.0:
+                if frames % 500 == 0 and sent < 8:
+                    program = (b'textmsg("framing")\n', b"def bad():\n  x = [1]\n  y = x[4]\nend\n",
+                               b"movej([0, 0, 0], a=)\n", b"sleep(0.01)\n")[sent % 4]
+                    s.sendall(program)
+                    other.sendall(program)
+                    sent += 1
+                (size,) = struct.unpack(">i", recv_exact(s, 4))
+                assert size == 1220, f"packet {frames} is {size} bytes"
+                recv_exact(s, size - 4)
+                frames += 1
+    assert frames > 1000
+
+
+def test_a_program_nested_too_deeply_is_a_runtime_exception_not_a_dropped_connection(twin: LiveGateway) -> None:
+    log = MessageLog(twin)
+    try:
+        with socket.create_connection((twin.ur_host, twin.ports["secondary"]), timeout=5) as s:
+            s.sendall(b"x = " + b"(" * 200 + b"1" + b")" * 200 + b"\n")
+            until(log.runtime_exceptions, what="runtime exception")
+            s.sendall(b"set_digital_out(7, True)\n")  # the connection still takes programs
+            until(lambda: twin.state()["robot"]["digital_out"][7], what="digital out 7")
+            s.sendall(b"set_digital_out(7, False)\n")
+            until(lambda: not twin.state()["robot"]["digital_out"][7], what="digital out 7 off")
+    finally:
+        log.close()
+
+
+# ---- python-urx ------------------------------------------------------------------------------------------
+
+def test_urx_moves_with_wait_return_when_the_move_ends_and_io_reads_the_masterboard(twin: LiveGateway) -> None:
+    robot = urrobot.URRobot(twin.ur_host)
+    try:
+        start = wait_idle(twin)["robot"]["tcp_pose"]
+        assert close(robot.getl(), start)
+        target = list(start)
+        target[2] += 0.04
+        robot.movel(target, acc=0.5, vel=0.2, wait=True)
+        assert close(twin.state()["robot"]["tcp_pose"][:3], target[:3], 1e-4)
+        robot.translate((0.03, 0.0, 0.0), acc=0.5, vel=0.2, wait=True)
+        assert abs(twin.state()["robot"]["tcp_pose"][0] - (target[0] + 0.03)) < 1e-4
+        q = robot.getj()
+        q[5] += 0.3
+        robot.movej(q, acc=1.0, vel=1.0, wait=True)
+        assert abs(twin.state()["robot"]["joints"][5] - q[5]) < 1e-4
+        robot.movel(start, acc=0.5, vel=0.2, wait=True)
+        robot.movej(wait_idle(twin)["robot"]["joints"][:5] + [q[5] - 0.3], acc=1.0, vel=1.0, wait=True)
+
+        assert robot.get_digital_out(2) == 0
+        robot.send_program("set_digital_out(2, True)")
+        until(lambda: robot.get_digital_out(2) == 1, what="urx sees digital out 2")
+        assert twin.state()["robot"]["digital_out"][2] is True
+        assert robot.get_analog_inputs() == (0.0, 0.0)  # nothing in the cell drives the analog inputs
+        robot.send_program("set_digital_out(2, False)")
+        until(lambda: robot.get_digital_out(2) == 0, what="urx sees digital out 2 off")
+    finally:
+        robot.close()
+
+
+# ---- ur_rtde ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def rtde(twin: LiveGateway) -> Iterator[tuple[Any, Any, Any]]:
+    control = rtde_control.RTDEControlInterface(twin.ur_host)
+    receive = rtde_receive.RTDEReceiveInterface(twin.ur_host)
+    io = rtde_io.RTDEIOInterface(twin.ur_host)
+    try:
+        yield control, receive, io
+    finally:
+        control.disconnect()
+        receive.disconnect()
+        io.disconnect()
+
+
+def settled(gw: LiveGateway) -> dict[str, Any]:
+    """The twin's robot state once the arm stands still (the control script keeps running)."""
+    def still() -> dict[str, Any] | None:
+        first = gw.state()["robot"]
+        time.sleep(0.02)
+        second = gw.state()["robot"]
+        return second if close(first["joints"], second["joints"], 1e-9) else None
+    return until(still, what="arm at rest")  # type: ignore[no-any-return]
+
+
+def test_rtde_control_moves_j_l_fk_and_a_blended_path(twin: LiveGateway, rtde: tuple[Any, Any, Any]) -> None:
+    control, receive, _ = rtde
+    assert control.isProgramRunning()
+    q0 = receive.getActualQ()
+    q1 = list(q0)
+    q1[0] += 0.3
+    assert control.moveJ(q1, 1.0, 1.0)
+    assert close(twin.state()["robot"]["joints"], q1)
+    until(lambda: close(receive.getActualQ(), q1), what="receive shows moveJ's target")
+
+    pose = twin.state()["robot"]["tcp_pose"]
+    up = list(pose)
+    up[2] += 0.05
+    assert control.moveL(up, 0.25, 1.2)
+    assert same_pose(twin.state()["robot"]["tcp_pose"], up)
+    assert control.moveL_FK(q1, 0.25, 1.2)
+    assert close(twin.state()["robot"]["joints"], q1, 1e-4)
+
+    side = list(pose)
+    side[1] += 0.05
+    path = [up + [0.25, 1.2, 0.0], side + [0.25, 1.2, 0.02], pose + [0.25, 1.2, 0.0]]
+    assert control.moveL(path)
+    assert same_pose(twin.state()["robot"]["tcp_pose"], pose)
+    assert control.isSteady()
+    assert control.moveJ(q0, 1.0, 1.0)
+
+
+def test_rtde_control_asynchronous_move_reports_progress_and_stops(twin: LiveGateway,
+                                                                    rtde: tuple[Any, Any, Any]) -> None:
+    control, receive, _ = rtde
+    start = settled(twin)
+    far = list(start["tcp_pose"])
+    far[2] += 0.15
+    assert control.moveL(far, 0.05, 0.5, True)
+    until(lambda: control.getAsyncOperationProgress() >= 0, what="async operation running")
+    until(lambda: max(abs(v) for v in receive.getActualQd()) > 0.01, what="arm moving")
+    assert not control.isSteady()
+    control.stopL(2.0)
+    until(lambda: control.getAsyncOperationProgress() < 0, what="async operation finished")
+    stopped = settled(twin)
+    assert start["tcp_pose"][2] < stopped["tcp_pose"][2] < far[2] - 0.01  # stopped on the way
+    assert control.isSteady()
+
+    assert control.moveJ(start["joints"], 1.0, 1.0, True)
+    until(lambda: control.getAsyncOperationProgress() < 0, what="async moveJ finished")
+    assert close(settled(twin)["joints"], start["joints"])
+    q = list(start["joints"])
+    q[5] += 0.4
+    assert control.moveJ(q, 0.3, 0.3, True)
+    until(lambda: max(abs(v) for v in receive.getActualQd()) > 0.01, what="arm moving")
+    control.stopJ(1.0)
+    until(lambda: control.getAsyncOperationProgress() < 0, what="stopJ ended the move")
+    assert start["joints"][5] < settled(twin)["joints"][5] < q[5]
+    assert control.moveJ(start["joints"], 1.0, 1.0)
+
+
+def test_rtde_control_servo_and_speed(twin: LiveGateway, rtde: tuple[Any, Any, Any]) -> None:
+    control, receive, _ = rtde
+    q0 = settled(twin)["joints"]
+    target = list(q0)
+    for i in range(1, 101):
+        t0 = control.initPeriod()
+        target[0] = q0[0] + 0.1 * i / 100
+        assert control.servoJ(target, 0.5, 0.5, 0.008, 0.1, 300)
+        control.waitPeriod(t0)
+    until(lambda: close(receive.getActualQ(), target, 1e-4), what="servoJ target reached")
+    assert control.servoStop()
+
+    pose = settled(twin)["tcp_pose"]
+    goal = list(pose)
+    for i in range(1, 51):
+        t0 = control.initPeriod()
+        goal[2] = pose[2] + 0.01 * i / 50
+        assert control.servoL(goal, 0.5, 0.5, 0.008, 0.1, 300)
+        control.waitPeriod(t0)
+    until(lambda: close(twin.state()["robot"]["tcp_pose"][:3], goal[:3], 1e-4), what="servoL target reached")
+    assert control.servoStop()
+
+    assert control.speedJ([0, 0, 0, 0, 0, 0.3], 2.0, 0.002)
+    until(lambda: abs(receive.getActualQd()[5] - 0.3) < 1e-3, what="joint speed reached")
+    assert control.speedStop(5.0)
+    after_j = settled(twin)["joints"]
+    assert after_j[5] > q0[5] + 0.01
+    assert control.speedL([0, 0, 0.02, 0, 0, 0], 0.5, 0.002)
+    until(lambda: abs(receive.getActualTCPSpeed()[2] - 0.02) < 1e-3, what="tool speed reached")
+    assert control.speedStop(5.0)
+    assert settled(twin)["tcp_pose"][2] > pose[2]
+    assert control.moveJ(q0, 1.0, 1.0)
+
+
+def test_rtde_control_settings_io_and_protective_stop(twin: LiveGateway, rtde: tuple[Any, Any, Any]) -> None:
+    control, receive, io = rtde
+    pose = settled(twin)["tcp_pose"]
+    cell_tcp = twin_tcp_offset(twin)
+    assert control.setTcp([0, 0, 0.1, 0, 0, 0])
+    until(lambda: abs(receive.getActualTCPPose()[2] - pose[2]) > 0.01, what="TCP offset applied")
+    assert control.getTCPOffset() == [0, 0, 0.1, 0, 0, 0]
+    assert control.setPayload(1.5, [0, 0, 0.02])
+    until(lambda: receive.getPayload() == 1.5 and receive.getPayloadCog() == [0, 0, 0.02], what="payload")
+    assert control.teachMode() and control.endTeachMode()
+    assert control.isSteady()
+
+    assert io.setStandardDigitalOut(3, True) and io.setToolDigitalOut(1, True)
+    until(lambda: receive.getDigitalOutState(3) and receive.getDigitalOutState(17), what="outputs on receive")
+    robot = twin.state()["robot"]
+    assert robot["digital_out"][3] is True and robot["tool_digital_out"][1] is True
+    assert io.setStandardDigitalOut(3, False) and io.setToolDigitalOut(1, False)
+    until(lambda: not twin.state()["robot"]["digital_out"][3], what="output 3 off")
+
+    log = MessageLog(twin)
+    try:
+        assert control.forceModeSetDamping(0.1) is False  # not modelled: fails at once, with a reason
+        assert any("force_mode_set_damping" in text for text, _, _ in until(log.runtime_exceptions))
+    finally:
+        log.close()
+    assert not control.isProgramRunning()
+    assert control.reuploadScript()
+    until(control.isProgramRunning, what="control script running again")
+
+    assert control.triggerProtectiveStop() is False  # the program stops with the arm
+    until(lambda: receive.getSafetyMode() == 3, what="protective stop on receive")
+    assert twin.state()["robot"]["safety_mode"] == "PROTECTIVE_STOP"
+    import dashboard_client
+
+    dashboard = dashboard_client.DashboardClient(twin.ur_host)
+    dashboard.connect()
+    try:
+        dashboard.unlockProtectiveStop()
+    finally:
+        dashboard.disconnect()
+    until(lambda: receive.getSafetyMode() == 1, what="protective stop released")
+    assert control.reuploadScript()
+    until(control.isProgramRunning, what="control script running again")
+    assert control.setTcp(cell_tcp)
+    control.disconnect()
+    assert control.reconnect()
+    assert control.isProgramRunning()
+    q = settled(twin)["joints"]
+    q2 = list(q)
+    q2[4] += 0.1
+    assert control.moveJ(q2, 1.0, 1.0) and control.moveJ(q, 1.0, 1.0)
+
+
+def twin_tcp_offset(gw: LiveGateway) -> list[float]:
+    import httpx
+
+    return list(httpx.get(f"{gw.http}/cell", timeout=10).json()["tcp_offset"])
+
