@@ -3,18 +3,22 @@ python-urx, on UR's own port numbers; and the framing of the real-time stream un
 
 from __future__ import annotations
 
+import math
+import os
 import socket
 import struct
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pinocchio as pin
 import pytest
 
 from labpour.gateway import primary
-from labpour.gateway.kinematics import pose_to_se3
+from labpour.gateway.kinematics import pose_to_se3, se3_to_pose
 from labpour.gateway.rtde import recv_exact
 from tests.gateway.live import LiveGateway, live_gateway, wait_idle
 
@@ -324,3 +328,87 @@ def twin_tcp_offset(gw: LiveGateway) -> list[float]:
 
     return list(httpx.get(f"{gw.http}/cell", timeout=10).json()["tcp_offset"])
 
+
+
+# ---- the paper's pour, as its ur_rtde code sends it -------------------------------------------------------
+
+def _run_job(gw: LiveGateway, job: dict[str, Any]) -> dict[str, Any]:
+    response = httpx.post(f"{gw.http}/execute", json={"job": job}, headers={"Idempotency-Key": os.urandom(8).hex()},
+                          timeout=10)
+    assert response.status_code == 202, response.text
+    return until(lambda: (ex := httpx.get(f"{gw.http}/executions/{response.json()['id']}", timeout=10).json())
+                 ["status"] in ("succeeded", "failed", "aborted") and ex, timeout_s=120, what="job done")
+
+
+def _raised(q: list[float]) -> list[float]:
+    """The arm folded up above ``q``'s place, the tool's orientation kept: a lab's taught transit pose."""
+    return [q[0], -2.2, 2.4, q[1] + q[2] + q[3] - 0.2, q[4], q[5]]
+
+
+def _script_list(values: Any) -> str:
+    return "[" + ", ".join(f"{float(v):.9f}" for v in values) + "]"
+
+
+def _tool_frame_pour(start_tcp: list[float], lip: np.ndarray, tilt_deg: float, steps: int) -> list[list[float]]:
+    """The pour as a tool-frame path (a rotation about tool z through the bottle's lip) turned into base-frame
+    poses, each ``[x, y, z, rx, ry, rz, v, a, blend]`` as ur_rtde's moveL(path) takes them."""
+    tcp = pose_to_se3(start_tcp)
+    lip_tool = tcp.actInv(lip)
+    path = []
+    for i in range(1, steps + 1):
+        turn = pin.exp3(np.array([0.0, 0.0, math.radians(tilt_deg) * i / steps]))
+        tool = pin.SE3(turn, lip_tool - turn @ lip_tool)
+        path.append(se3_to_pose(tcp * tool) + [0.05, 0.5, 0.015 if i < steps else 0.0])
+    return path
+
+
+def test_the_papers_pour_sent_as_movel_paths_fills_the_flask(tmp_path: Path) -> None:
+    from labpour.gateway.twin import Twin
+
+    with live_gateway(tmp_path, SPEED_FACTOR, standard_ports=True) as gw:
+        for job in ({"kind": "device", "device": "incubator", "operation": "open_door"},
+                    {"kind": "pick_place", "object": "flask_1", "from_location": "incubator_shelf_1",
+                     "to_location": "decapper"},
+                    {"kind": "device", "device": "decapper", "operation": "open"},
+                    {"kind": "pick_place", "object": "flask_1", "from_location": "decapper", "to_location": "flask_holder"},
+                    {"kind": "pick_place", "object": "media_bottle", "from_location": "heater", "to_location": "decapper"},
+                    {"kind": "device", "device": "decapper", "operation": "open"}):
+            assert _run_job(gw, job)["status"] == "succeeded", job
+        # The lab's pick program (URScript on the secondary port), from the cell model's grasp plan.
+        planner = Twin(speed_factor=None)
+        try:
+            plan = planner.cell.plan_grasp(planner.cell.objects["media_bottle"], "decapper")
+            k = planner.cell.kin
+            lines = ["def pick():", "  rq_activate()", "  rq_open()",
+                     f"  movej({_script_list(_raised(list(plan['far'])))}, a=1.5, v=0.8)",
+                     f"  movej({_script_list(plan['far'])}, a=1.5, v=0.8)"]
+            lines += [f"  movel(p{_script_list(k.forward(plan[n]))}, a=0.5, v=0.1)" for n in ("pre", "pre_low", "grasp")]
+            lines.append("  rq_close()")
+            lines += [f"  movel(p{_script_list(k.forward(plan[n]))}, a=0.5, v=0.1)" for n in ("lifted", "pre", "far")]
+            lines += [f"  movej({_script_list(_raised(list(plan['far'])))}, a=1.5, v=0.8)", "end", ""]
+        finally:
+            planner.close()
+        with socket.create_connection((gw.ur_host, gw.ports["secondary"]), timeout=5) as s:
+            s.sendall("\n".join(lines).encode())
+            until(lambda: gw.state()["robot"]["held_object"] == "media_bottle", timeout_s=60, what="bottle held")
+        before = wait_idle(gw, 60)
+        cell = httpx.get(f"{gw.http}/cell", timeout=10).json()
+        start = cell["pour_start"][cell["objects"]["media_bottle"]["container"]]["flask_holder"]
+
+        control = rtde_control.RTDEControlInterface(gw.ur_host)
+        try:
+            q_start = control.getInverseKinematics(start["tcp_pose"], _raised(before["robot"]["joints"]))
+            assert control.moveJ(_raised(q_start), 1.0, 1.0) and control.moveJ(q_start, 0.5, 0.5)
+            pour = _tool_frame_pour(start["tcp_pose"], np.array(start["exit_point"]), 25.0, 8)
+            assert control.moveL(pour)
+            time.sleep(1.0)  # the hold (4 s of the twin's time at its speed factor)
+            back = [p[:6] + [0.05, 0.5, 0.015] for p in reversed(pour[:-1])] + [start["tcp_pose"] + [0.05, 0.5, 0.0]]
+            assert control.moveL(back)
+            assert same_pose(gw.state()["robot"]["tcp_pose"], start["tcp_pose"])
+        finally:
+            control.disconnect()
+        after = gw.state()["objects"]
+        received = after["flask_1"]["liquid_ml"] - before["objects"]["flask_1"]["liquid_ml"]
+        poured = before["objects"]["media_bottle"]["liquid_ml"] - after["media_bottle"]["liquid_ml"]
+        assert received > 5.0
+        assert poured >= received
