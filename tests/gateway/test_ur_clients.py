@@ -287,6 +287,8 @@ def test_rtde_control_settings_io_and_protective_stop(twin: LiveGateway, rtde: t
     robot = twin.state()["robot"]
     assert robot["digital_out"][3] is True and robot["tool_digital_out"][1] is True
     assert io.setStandardDigitalOut(3, False) and io.setToolDigitalOut(1, False)
+    assert io.setAnalogOutputVoltage(0, 0.5)  # half of the 0-10 V range
+    until(lambda: abs(receive.getStandardAnalogOutput0() - 5.0) < 1e-9, what="analog output on receive")
     until(lambda: not twin.state()["robot"]["digital_out"][3], what="output 3 off")
 
     log = MessageLog(twin)
@@ -321,6 +323,23 @@ def test_rtde_control_settings_io_and_protective_stop(twin: LiveGateway, rtde: t
     q2 = list(q)
     q2[4] += 0.1
     assert control.moveJ(q2, 1.0, 1.0) and control.moveJ(q, 1.0, 1.0)
+
+
+
+def test_rtde_control_watchdog_stops_the_program_when_the_client_goes_quiet(twin: LiveGateway,
+                                                                            rtde: tuple[Any, Any, Any]) -> None:
+    control, _, _ = rtde
+    until(control.isProgramRunning, what="control script running")
+    log = MessageLog(twin)
+    try:
+        assert control.setWatchdog(20.0)  # the client must write its command register at 20 Hz or more
+        until(lambda: not control.isProgramRunning(), what="watchdog stopped the program")
+        assert any("watchdog" in text for text, _, _ in until(log.runtime_exceptions))
+    finally:
+        log.close()
+    assert twin.state()["robot"]["safety_mode"] == "NORMAL"
+    assert control.reuploadScript()
+    until(control.isProgramRunning, what="control script running again")
 
 
 def twin_tcp_offset(gw: LiveGateway) -> list[float]:
