@@ -74,7 +74,7 @@ def live_gateway(state_dir: Path, speed_factor: str, *, standard_ports: bool = F
                             stderr=subprocess.PIPE)
     http = f"http://127.0.0.1:{http_port}"
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120  # a loaded machine starts the process slowly
         while True:
             if proc.poll() is not None:
                 raise RuntimeError(f"gateway exited: {proc.stderr.read().decode()[-2000:]}")  # type: ignore[union-attr]

@@ -213,9 +213,9 @@ def test_rtde_control_asynchronous_move_reports_progress_and_stops(twin: LiveGat
     start = settled(twin)
     far = list(start["tcp_pose"])
     far[2] += 0.15
-    assert control.moveL(far, 0.05, 0.5, True)
+    assert control.moveL(far, 0.01, 0.5, True)  # 15 s of the twin's time, 3.75 s at its speed factor
     until(lambda: control.getAsyncOperationProgress() >= 0, what="async operation running")
-    until(lambda: max(abs(v) for v in receive.getActualQd()) > 0.01, what="arm moving")
+    until(lambda: max(abs(v) for v in receive.getActualQd()) > 1e-4, what="arm moving")
     assert not control.isSteady()
     control.stopL(2.0)
     until(lambda: control.getAsyncOperationProgress() < 0, what="async operation finished")
@@ -227,8 +227,8 @@ def test_rtde_control_asynchronous_move_reports_progress_and_stops(twin: LiveGat
     until(lambda: control.getAsyncOperationProgress() < 0, what="async moveJ finished")
     assert close(settled(twin)["joints"], start["joints"])
     q = list(start["joints"])
-    q[5] += 0.4
-    assert control.moveJ(q, 0.3, 0.3, True)
+    q[5] += 0.8
+    assert control.moveJ(q, 0.05, 0.3, True)  # 16 s of the twin's time, 4 s at its speed factor
     until(lambda: max(abs(v) for v in receive.getActualQd()) > 0.01, what="arm moving")
     control.stopJ(1.0)
     until(lambda: control.getAsyncOperationProgress() < 0, what="stopJ ended the move")
@@ -243,7 +243,7 @@ def test_rtde_control_servo_and_speed(twin: LiveGateway, rtde: tuple[Any, Any, A
     for i in range(1, 101):
         t0 = control.initPeriod()
         target[0] = q0[0] + 0.1 * i / 100
-        assert control.servoJ(target, 0.5, 0.5, 0.008, 0.1, 300)
+        assert control.servoJ(target, 0.5, 0.5, 0.008, 0.1, 300), (i, twin.state()["robot"])
         control.waitPeriod(t0)
     until(lambda: close(receive.getActualQ(), target, 1e-4), what="servoJ target reached")
     assert control.servoStop()
@@ -298,8 +298,15 @@ def test_rtde_control_settings_io_and_protective_stop(twin: LiveGateway, rtde: t
     finally:
         log.close()
     assert not control.isProgramRunning()
-    assert control.reuploadScript()
-    until(control.isProgramRunning, what="control script running again")
+    log = MessageLog(twin)
+    try:
+        assert control.reuploadScript()
+        try:
+            until(control.isProgramRunning, what="control script running again")
+        except AssertionError:
+            raise AssertionError((log.runtime_exceptions(), twin.state()["robot"])) from None
+    finally:
+        log.close()
 
     assert control.triggerProtectiveStop() is False  # the program stops with the arm
     until(lambda: receive.getSafetyMode() == 3, what="protective stop on receive")

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from enum import IntEnum
 from typing import Any
 
@@ -118,13 +118,14 @@ def start_rtde_control(robot: Robot, runner: ProgramRunner, text: str) -> Progra
 class RTDEControlProgram:
     def __init__(self, robot: Robot, text: str) -> None:
         self.robot = robot
+        self.received_at = time.perf_counter()  # the client may write its first command before run() starts
         self.int_offset = self._offset(text, "int")
         self.float_offset = self._offset(text, "float")
         self.path = self._move_path(text)
         self.interpreter = Interpreter(robot)
         self.async_write_count = 0
         self.async_op_id = 0
-        self.motion: Iterator[None] | None = None
+        self.motion: Generator[None, None, None] | None = None
         self.motion_kind: str | None = None  # "move", "stop", "speed", "servo"
         self.speed: tuple[int, np.ndarray, float] = (1, np.zeros(6), 0.5)  # type (1 joint, 0 tool), target, acc
         self.servo_target = robot.q.copy()
@@ -166,10 +167,10 @@ class RTDEControlProgram:
 
     # ---- registers ------------------------------------------------------------------------------------
     def read_int(self, i: int) -> int:
-        return int(self.robot.registers["input_int"].get(i + self.int_offset, 0))  # type: ignore[call-overload]
+        return int(self.robot.registers["input_int"].get(i + self.int_offset, 0))
 
     def read_float(self, i: int) -> float:
-        return float(self.robot.registers["input_double"].get(i + self.float_offset, 0.0))  # type: ignore[arg-type]
+        return float(self.robot.registers["input_double"].get(i + self.float_offset, 0.0))
 
     def read_vector(self, i: int) -> list[float]:
         return [self.read_float(i + k) for k in range(6)]
@@ -193,6 +194,12 @@ class RTDEControlProgram:
         self.write_int(2, reg)
 
     # ---- the loop ----------------------------------------------------------------------------------------
+    def command(self) -> int:
+        """The command register; a value no RTDE package wrote since the script arrived is no command (a call
+        that failed leaves its command there, and a program that ran it again would fail again)."""
+        written = self.robot.input_written_at.get(f"input_int_register_{self.int_offset}", 0.0)
+        return self.read_int(0) if written >= self.received_at else int(Command.NO_CMD)
+
     def run(self) -> None:
         self.write_async_progress(-1)
         self.write_int(0, READY)
@@ -201,7 +208,7 @@ class RTDEControlProgram:
         try:
             while keep_running:
                 self.check_watchdog()
-                cmd = self.read_int(0)
+                cmd = self.command()
                 if cmd in CONTINUOUS:
                     keep_running = self.process(cmd)
                     self.write_int(0, READY)
@@ -224,6 +231,8 @@ class RTDEControlProgram:
                 return
             except StopIteration:
                 self.end_motion()
+            except MotionError as exc:  # an asynchronous move's path refused: a runtime error, as for a sync one
+                raise ScriptError(str(exc)) from None
         self.robot.idle(CONTROL_PERIOD_S)
         if self.robot.speed_factor is None:
             time.sleep(CONTROL_PERIOD_S)  # no pacing: waiting for the client must not spin
@@ -233,7 +242,7 @@ class RTDEControlProgram:
         if kind in ("move", "stop"):
             self.write_async_progress(-1)
 
-    def start_motion(self, kind: str, steps: Iterator[None]) -> None:
+    def start_motion(self, kind: str, steps: Generator[None, None, None]) -> None:
         self.kill_motion()
         self.motion, self.motion_kind = steps, kind
         if kind in ("move", "stop"):
@@ -259,14 +268,14 @@ class RTDEControlProgram:
             raise ScriptError(f"RTDE watchdog: {name} not updated at {min_frequency:g} Hz, program stopped")
 
     # ---- motions (generators: one 2 ms step per iteration) ---------------------------------------------
-    def moves(self, kind: str, target: Any, a: float, v: float) -> Iterator[None]:
+    def moves(self, kind: str, target: Any, a: float, v: float) -> Generator[None, None, None]:
         r = self.robot
         if kind == "movej":
             yield from r.path_steps(r.movej_path(np.asarray(target, float), a, v))
         else:
             yield from r.path_steps(r.movel_path(list(target), a, v))
 
-    def path_moves(self) -> Iterator[None]:
+    def path_moves(self) -> Generator[None, None, None]:
         r = self.robot
         for index, call in self.path:
             if self.motion_kind == "move":
@@ -289,7 +298,7 @@ class RTDEControlProgram:
             yield from r.path_steps(path, radius)
         yield from r.flush_steps()
 
-    def stop_steps(self, deceleration: float) -> Iterator[None]:
+    def stop_steps(self, deceleration: float) -> Generator[None, None, None]:
         r = self.robot
         qd = r.qd.copy()
         deceleration = max(deceleration, 1e-6)
@@ -299,7 +308,7 @@ class RTDEControlProgram:
             yield
         r.come_to_rest()
 
-    def speed_steps(self) -> Iterator[None]:
+    def speed_steps(self) -> Generator[None, None, None]:
         r = self.robot
         current = r.qd.copy()
         while True:
@@ -315,7 +324,7 @@ class RTDEControlProgram:
                 r.step_to(r.q + current * CONTROL_PERIOD_S)
             yield
 
-    def servo_steps(self) -> Iterator[None]:
+    def servo_steps(self) -> Generator[None, None, None]:
         r = self.robot
         while True:
             target, t = self.servo_target.copy(), self.servo_time
@@ -362,8 +371,9 @@ class RTDEControlProgram:
                     self.start_motion("servo", self.servo_steps())
             elif cmd in (Command.SPEED_STOP, Command.SERVO_STOP):
                 deceleration = self.read_float(0)
+                tool = cmd == Command.SERVO_STOP or self.speed[0] == 0  # the script's stopl, else stopj
                 self.kill_motion(("speed",) if cmd == Command.SPEED_STOP else ("servo",))
-                self.run_now(self.stop_steps(deceleration if cmd == Command.SPEED_STOP else deceleration * 4))
+                self.run_now(self.stop_steps(deceleration * 4 if tool else deceleration))
             elif cmd in (Command.STOPL, Command.STOPJ):
                 deceleration, asynchronous = self.read_float(0), self.read_int(1) == 1
                 self.kill_motion(("move", "stop"))

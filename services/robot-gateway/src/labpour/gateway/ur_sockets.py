@@ -6,6 +6,7 @@ Malformed input on a connection closes that connection only.
 
 from __future__ import annotations
 
+import collections
 import logging
 import re
 import socket
@@ -250,16 +251,38 @@ class ScriptStateHandler(socketserver.BaseRequestHandler):
     state_period_s: float | None = 0.1  # robot-state messages; None: this port streams something else
     forward_messages = True  # the version message on connect, runtime exceptions and text messages of programs
 
+    MAX_QUEUED = 64  # messages; a client that stops reading (ur_rtde's script client never reads) loses the oldest
+
     def setup(self) -> None:
-        self.send_lock = threading.Lock()
         self.closed = threading.Event()
+        self.queue: collections.deque[bytes] = collections.deque(maxlen=self.MAX_QUEUED)
+        self.queued = threading.Condition()
+        # A blocking twin of the socket for the writer: the reader's 0.5 s timeout must not cut a message.
+        self.out = self.request.dup()
+        self.out.settimeout(None)
+        threading.Thread(target=self.write_loop, daemon=True).start()
 
     def send(self, data: bytes) -> None:
-        with self.send_lock:
-            try:
-                self.request.sendall(data)
-            except OSError:
-                self.closed.set()
+        """Queue one whole message; one writer sends them in order, so messages never interleave and no
+        producer (the controller's program thread among them) waits on a slow client."""
+        with self.queued:
+            self.queue.append(data)
+            self.queued.notify()
+
+    def write_loop(self) -> None:
+        try:
+            while not self.closed.is_set():
+                with self.queued:
+                    while not self.queue and not self.closed.is_set():
+                        self.queued.wait(0.2)
+                    batch = b"".join(self.queue)
+                    self.queue.clear()
+                if batch:
+                    self.out.sendall(batch)
+        except OSError:
+            self.closed.set()
+        finally:
+            self.out.close()
 
     def on_message(self, kind: str, text: str) -> None:
         line = col = 0
