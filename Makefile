@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-DISTS := libs/core libs/render services/pour-planner services/robot-gateway services/vision[train] services/orchestrator
+DISTS := libs/core[geometry] libs/render[scene] services/pour-planner[sim,report] services/robot-gateway[calibrate] services/vision[train] services/orchestrator[report]
 # This machine's pip configuration names local wheel folders that may not exist; pip warns once per package.
 PIP_NOISE := { grep -v "^WARNING: Location 'file://" || true; }
 INSTALL_INPUTS := Makefile requirements-dev.txt $(wildcard libs/*/pyproject.toml) $(wildcard services/*/pyproject.toml)

@@ -1,6 +1,9 @@
-# LabPour as containers: the four services and a one-shot demo run against them.
-# The same stack runs as local processes with `make up` (stack.toml); tests/test_deployment.py
-# keeps the two in agreement. Ports are published on the host's loopback only.
+# LabPour as containers: the four services, and the demo (profile "demo") run against them.
+#   docker compose up -d --build                      the services, healthy once every /ready answers
+#   docker compose --profile demo run --rm demo       the demo; its report lands in ./reports/demo
+# The same stack runs as local processes with `make up` (stack.toml); tests/test_deployment.py keeps the two in
+# agreement and `make compose-test` runs all of it on a Docker engine. Ports are published on the host's loopback.
+# Works with Compose v2 (`docker compose`) and v1 (`docker-compose` 1.28 or later).
 
 x-ready-check: &ready-check
   interval: 10s
@@ -10,7 +13,10 @@ x-ready-check: &ready-check
 
 services:
   vision:
-    build: {context: ., dockerfile: services/vision/Dockerfile}
+    build:
+      context: .
+      dockerfile: services/vision/Dockerfile
+      args: {BASE_IMAGE: "${LABPOUR_BASE_IMAGE:-python:3.11-slim}"}
     image: labpour/vision:0.1.0
     command: ["python", "-m", "labpour.vision"]
     environment:
@@ -19,13 +25,15 @@ services:
       LABPOUR_VISION_STATE_DIR: /var/lib/labpour
       LABPOUR_VISION_AUTH_TOKENS: ${LABPOUR_TOKENS:-}
     ports: ["127.0.0.1:8001:8001"]
-    volumes: ["model-data:/var/lib/labpour/models"]
     healthcheck:
       <<: *ready-check
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8001/ready', timeout=3)"]
 
   pour-planner:
-    build: {context: ., dockerfile: services/pour-planner/Dockerfile}
+    build:
+      context: .
+      dockerfile: services/pour-planner/Dockerfile
+      args: {BASE_IMAGE: "${LABPOUR_BASE_IMAGE:-python:3.11-slim}"}
     image: labpour/pour-planner:0.1.0
     command: ["python", "-m", "labpour.planner"]
     environment:
@@ -34,13 +42,15 @@ services:
       LABPOUR_PLANNER_STATE_DIR: /var/lib/labpour
       LABPOUR_PLANNER_AUTH_TOKENS: ${LABPOUR_TOKENS:-}
     ports: ["127.0.0.1:8002:8002"]
-    volumes: ["pool-data:/var/lib/labpour/pool"]
     healthcheck:
       <<: *ready-check
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8002/ready', timeout=3)"]
 
   robot-gateway:
-    build: {context: ., dockerfile: services/robot-gateway/Dockerfile}
+    build:
+      context: .
+      dockerfile: services/robot-gateway/Dockerfile
+      args: {BASE_IMAGE: "${LABPOUR_BASE_IMAGE:-python:3.11-slim}"}
     image: labpour/robot-gateway:0.1.0
     command: ["python", "-m", "labpour.gateway"]
     environment:
@@ -49,6 +59,8 @@ services:
       LABPOUR_GATEWAY_UR_BIND_HOST: 0.0.0.0
       LABPOUR_GATEWAY_STATE_DIR: /var/lib/labpour
       LABPOUR_GATEWAY_AUTH_TOKENS: ${LABPOUR_TOKENS:-}
+      # The twin at five times real time, as `make demo` runs it; LABPOUR_TWIN_SPEED=1 for real time.
+      LABPOUR_GATEWAY_SPEED_FACTOR: ${LABPOUR_TWIN_SPEED:-5}
     ports:
       - "127.0.0.1:8003:8003"
       - "127.0.0.1:29999:29999"
@@ -62,7 +74,10 @@ services:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8003/ready', timeout=3)"]
 
   orchestrator:
-    build: {context: ., dockerfile: services/orchestrator/Dockerfile}
+    build:
+      context: .
+      dockerfile: services/orchestrator/Dockerfile
+      args: {BASE_IMAGE: "${LABPOUR_BASE_IMAGE:-python:3.11-slim}"}
     image: labpour/orchestrator:0.1.0
     command: ["python", "-m", "labpour.orchestrator"]
     environment:
@@ -83,11 +98,24 @@ services:
       <<: *ready-check
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/ready', timeout=3)"]
 
+  # The demo: change media, then analyse growth, through the orchestrator's public API; writes
+  # ./reports/demo/index.html. It runs as LABPOUR_UID:LABPOUR_GID (default 1000:1000) so that the report belongs
+  # to the user who runs it: `mkdir -p reports/demo` first, and set both to `id -u` / `id -g` if yours differ.
   demo:
-    image: labpour/orchestrator:0.1.0
+    profiles: ["demo"]
+    build:
+      context: .
+      dockerfile: services/orchestrator/Dockerfile
+      args: {BASE_IMAGE: "${LABPOUR_BASE_IMAGE:-python:3.11-slim}", EXTRAS: "[report]"}
+    image: labpour/demo:0.1.0
     command: ["python", "-m", "labpour.orchestrator.demo", "--orchestrator-url", "http://orchestrator:8000",
-              "--gateway-url", "http://robot-gateway:8003", "--out", "/reports"]
+              "--gateway-url", "http://robot-gateway:8003", "--out", "/reports", "--speed", "${LABPOUR_TWIN_SPEED:-5}"]
+    user: "${LABPOUR_UID:-1000}:${LABPOUR_GID:-1000}"
+    environment:
+      HOME: /tmp
+      MPLCONFIGDIR: /tmp/matplotlib
     restart: "no"
+    healthcheck: {disable: true}  # a one-shot run, not a service: the image's orchestrator check does not apply
     volumes: ["./reports/demo:/reports"]
     depends_on:
       orchestrator: {condition: service_healthy}
@@ -95,5 +123,3 @@ services:
 volumes:
   orchestrator-db:
   gateway-state:
-  model-data:
-  pool-data:

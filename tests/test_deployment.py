@@ -1,7 +1,8 @@
 """compose.yaml and the Dockerfiles agree with the local launcher's stack.toml.
 
-There is no Docker engine on the development machines, so this is what can be checked:
-the same services, ports, commands, env, healthchecks and start order in both.
+What can be checked without a Docker engine: the same services, ports, commands, env, healthchecks and
+start order in both, volumes mounted where the services keep their state. `make compose-test`
+(scripts/compose/compose-test.sh) builds the images and runs the stack and the demo on an engine.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ SERVICES = sorted(STACK.services)
 
 
 def dockerfile(name: str) -> list[tuple[str, str]]:
-    """(instruction, arguments) pairs, with continuation lines joined."""
+    """(instruction, arguments) pairs of the whole file, with continuation lines joined."""
     text = (REPO_ROOT / STACK.services[name].dockerfile).read_text().replace("\\\n", " ")
     pairs = []
     for line in text.splitlines():
@@ -33,8 +34,15 @@ def dockerfile(name: str) -> list[tuple[str, str]]:
     return pairs
 
 
-def instructions(name: str, wanted: str) -> list[str]:
-    return [args for instruction, args in dockerfile(name) if instruction == wanted]
+def final_stage(name: str) -> list[tuple[str, str]]:
+    """The instructions of the stage that becomes the image (from its FROM on)."""
+    pairs = dockerfile(name)
+    last_from = max(i for i, (instruction, _) in enumerate(pairs) if instruction == "FROM")
+    return pairs[last_from:]
+
+
+def instructions(name: str, wanted: str, pairs: list[tuple[str, str]] | None = None) -> list[str]:
+    return [args for instruction, args in (final_stage(name) if pairs is None else pairs) if instruction == wanted]
 
 
 def env_of(name: str) -> dict[str, str]:
@@ -52,12 +60,38 @@ def test_compose_has_the_stack_services_and_a_one_shot_demo():
     assert demo["command"][:3] == ["python", "-m", "labpour.orchestrator.demo"]
     assert demo["depends_on"]["orchestrator"]["condition"] == "service_healthy"
     assert demo.get("restart") == "no"
+    assert demo["profiles"] == ["demo"], "`compose up` starts the services only"
+    assert demo["healthcheck"] == {"disable": True}, "a one-shot run has no /ready to check"
+    assert demo["build"]["dockerfile"] == STACK.services["orchestrator"].dockerfile
+    assert not demo["user"].startswith(("0:", "root")), "the demo runs as the user who reads the report"
+    speed = "${LABPOUR_TWIN_SPEED:-5}"  # the speed `make demo` gives the twin (the demo's --speed default)
+    assert COMPOSE["services"]["robot-gateway"]["environment"]["LABPOUR_GATEWAY_SPEED_FACTOR"] == speed
+    assert demo["command"][demo["command"].index("--speed") + 1] == speed
+
+
+def test_every_named_volume_holds_a_service_state_dir():
+    """A named volume is mounted where its service keeps durable state, and every one declared is used."""
+    mounted = set()
+    for name in SERVICES:
+        service, prefix = COMPOSE["services"][name], STACK.services[name].env_prefix
+        for volume in service.get("volumes", []):
+            source, target = volume.split(":")[:2]
+            if source in COMPOSE["volumes"]:
+                mounted.add(source)
+                assert target == service["environment"][f"{prefix}STATE_DIR"], f"{name}: {source} is not its STATE_DIR"
+    assert mounted == set(COMPOSE["volumes"])
+    assert {"orchestrator", "robot-gateway"} <= {n for n in SERVICES if COMPOSE["services"][n].get("volumes")}
+
+
+def test_builds_take_the_base_image_from_one_variable():
+    for name, service in COMPOSE["services"].items():
+        assert service["build"]["args"]["BASE_IMAGE"] == "${LABPOUR_BASE_IMAGE:-python:3.11-slim}", name
 
 
 @pytest.mark.parametrize("name", SERVICES)
 def test_compose_service_matches_the_launcher(name):
     spec, service = STACK.services[name], COMPOSE["services"][name]
-    assert service["build"] == {"context": ".", "dockerfile": spec.dockerfile}
+    assert {k: service["build"][k] for k in ("context", "dockerfile")} == {"context": ".", "dockerfile": spec.dockerfile}
     assert service["command"] == ["python", "-m", spec.module]
     published = {int(p.split(":")[-1]) for p in service["ports"]}
     assert published == {spec.port, *spec.extra_ports}
@@ -82,8 +116,10 @@ def test_compose_service_matches_the_launcher(name):
 @pytest.mark.parametrize("name", SERVICES)
 def test_dockerfile_matches_the_launcher(name):
     spec = STACK.services[name]
-    base = instructions(name, "FROM")
-    assert base and re.fullmatch(r"python:3\.11-slim", base[0]), base
+    whole = dockerfile(name)
+    assert whole[0] == ("ARG", "BASE_IMAGE=python:3.11-slim"), whole[0]
+    stages = instructions(name, "FROM", whole)
+    assert len(stages) >= 2 and all(re.fullmatch(r"\$\{BASE_IMAGE\}( AS \w+)?", s) for s in stages), stages
     assert instructions(name, "USER") == ["labpour"], "services run as a non-root user"
     exposed = {int(p) for args in instructions(name, "EXPOSE") for p in args.split()}
     assert exposed == {spec.port, *spec.extra_ports}
@@ -93,13 +129,16 @@ def test_dockerfile_matches_the_launcher(name):
     assert env[f"{spec.env_prefix}HOST"] == "0.0.0.0"
     health = " ".join(instructions(name, "HEALTHCHECK"))
     assert f"http://127.0.0.1:{spec.port}/ready" in health
-    copies = [args.split()[0] for args in instructions(name, "COPY")]
+    copies = [args.split()[0] for args in instructions(name, "COPY", whole)]
     assert "libs/core" in copies and str(Path(spec.dockerfile).parent) in copies
+    assert instructions(name, "COPY") == ["--from=build /opt/labpour /opt/labpour"], "the image takes the built venv"
 
 
-def test_vision_image_uses_the_cpu_torch_build():
-    runs = " ".join(instructions("vision", "RUN"))
-    assert "download.pytorch.org/whl/cpu" in runs and "torch==" in runs
+@pytest.mark.parametrize("name", SERVICES)
+def test_images_install_no_torch(name):
+    """Serving needs no torch (vision serves with ONNX Runtime); no image installs it or the training extra."""
+    runs = " ".join(instructions(name, "RUN", dockerfile(name)))
+    assert "torch" not in runs and "[train]" not in runs
 
 
 @pytest.mark.parametrize("name", SERVICES)
@@ -107,6 +146,6 @@ def test_every_python_dependency_a_service_imports_is_copied_into_its_image(name
     """A service whose package depends on another LabPour distribution gets it in its image."""
     pyproject = tomllib.loads(((REPO_ROOT / STACK.services[name].dockerfile).parent / "pyproject.toml").read_text())
     needed = {m.group(1) for dep in pyproject["project"]["dependencies"] if (m := re.match(r"labpour-([a-z]+)", dep))}
-    copies = {args.split()[0] for args in instructions(name, "COPY")}
+    copies = {args.split()[0] for args in instructions(name, "COPY", dockerfile(name))}
     for lib in needed:
         assert f"libs/{lib}" in copies, f"{name} depends on labpour-{lib} but its image lacks libs/{lib}"

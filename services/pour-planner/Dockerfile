@@ -1,16 +1,24 @@
-# syntax=docker/dockerfile:1
-# LabPour pour-planner. Build from the repository root: docker build -f services/pour-planner/Dockerfile .
-FROM python:3.11-slim
+# LabPour pour-planner (serves from the shipped pool; no SPH engine). Build from the repository root: docker build -f services/pour-planner/Dockerfile .
+# BASE_IMAGE is python:3.11-slim; any image with Python 3.11 as `python` first on PATH will do (where no registry
+# can be reached, scripts/compose/standin-base.sh builds one).
+ARG BASE_IMAGE=python:3.11-slim
 
-ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libgomp1 && rm -rf /var/lib/apt/lists/*
+# Build stage: the distributions and their dependencies into a virtual environment, trimmed (trim_venv.py).
+FROM ${BASE_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/labpour
+COPY libs/core /src/libs/core
+COPY services/pour-planner /src/services/pour-planner
+COPY scripts/compose/trim_venv.py /src/trim_venv.py
+RUN /opt/labpour/bin/pip install /src/libs/core /src/services/pour-planner \
+ && /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
+
+FROM ${BASE_IMAGE}
 RUN useradd --create-home --uid 10001 labpour && mkdir -p /var/lib/labpour && chown labpour /var/lib/labpour
-WORKDIR /app
-COPY libs/core /app/libs/core
-COPY services/pour-planner /app/services/pour-planner
-RUN pip install /app/libs/core /app/services/pour-planner
-
+COPY --from=build /opt/labpour /opt/labpour
+ENV PATH=/opt/labpour/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 USER labpour
+WORKDIR /home/labpour
 ENV LABPOUR_PLANNER_HOST=0.0.0.0 LABPOUR_PLANNER_PORT=8002 LABPOUR_PLANNER_STATE_DIR=/var/lib/labpour
 EXPOSE 8002
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=5 \

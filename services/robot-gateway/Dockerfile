@@ -1,17 +1,27 @@
-# syntax=docker/dockerfile:1
 # LabPour robot-gateway. Build from the repository root: docker build -f services/robot-gateway/Dockerfile .
-FROM python:3.11-slim
+# BASE_IMAGE is python:3.11-slim; any image with Python 3.11 as `python` first on PATH will do (where no registry
+# can be reached, scripts/compose/standin-base.sh builds one).
+ARG BASE_IMAGE=python:3.11-slim
 
-ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libgomp1 && rm -rf /var/lib/apt/lists/*
+# Build stage: the distributions and their dependencies into a virtual environment, trimmed (trim_venv.py).
+FROM ${BASE_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/labpour
+COPY libs/core /src/libs/core
+COPY libs/render /src/libs/render
+COPY services/robot-gateway /src/services/robot-gateway
+COPY scripts/compose/trim_venv.py /src/trim_venv.py
+RUN /opt/labpour/bin/pip install /src/libs/core /src/libs/render /src/services/robot-gateway \
+ && /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
+
+FROM ${BASE_IMAGE}
+# libatomic1: Dr.Jit (Mitsuba, the camera renderer) links it; the wheels bundle every other library.
+RUN apt-get update && apt-get install -y --no-install-recommends libatomic1 && rm -rf /var/lib/apt/lists/*
 RUN useradd --create-home --uid 10001 labpour && mkdir -p /var/lib/labpour && chown labpour /var/lib/labpour
-WORKDIR /app
-COPY libs/core /app/libs/core
-COPY libs/render /app/libs/render
-COPY services/robot-gateway /app/services/robot-gateway
-RUN pip install /app/libs/core /app/libs/render /app/services/robot-gateway
-
+COPY --from=build /opt/labpour /opt/labpour
+ENV PATH=/opt/labpour/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 USER labpour
+WORKDIR /home/labpour
 ENV LABPOUR_GATEWAY_UR_BIND_HOST=0.0.0.0 LABPOUR_GATEWAY_HOST=0.0.0.0 LABPOUR_GATEWAY_PORT=8003 LABPOUR_GATEWAY_STATE_DIR=/var/lib/labpour
 EXPOSE 8003 29999 30001 30002 30003 30004
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=5 \

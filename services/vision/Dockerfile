@@ -1,18 +1,25 @@
-# syntax=docker/dockerfile:1
-# LabPour vision. Build from the repository root: docker build -f services/vision/Dockerfile .
-FROM python:3.11-slim
+# LabPour vision (serves with ONNX Runtime; no torch). Build from the repository root: docker build -f services/vision/Dockerfile .
+# BASE_IMAGE is python:3.11-slim; any image with Python 3.11 as `python` first on PATH will do (where no registry
+# can be reached, scripts/compose/standin-base.sh builds one).
+ARG BASE_IMAGE=python:3.11-slim
 
-ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+# Build stage: the distributions and their dependencies into a virtual environment, trimmed (trim_venv.py).
+FROM ${BASE_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/labpour
+COPY libs/core /src/libs/core
+COPY libs/render /src/libs/render
+COPY services/vision /src/services/vision
+COPY scripts/compose/trim_venv.py /src/trim_venv.py
+RUN /opt/labpour/bin/pip install /src/libs/core /src/libs/render /src/services/vision \
+ && /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
+
+FROM ${BASE_IMAGE}
 RUN useradd --create-home --uid 10001 labpour && mkdir -p /var/lib/labpour && chown labpour /var/lib/labpour
-WORKDIR /app
-# CPU-only torch from the PyTorch CPU wheel index (the default wheels bundle CUDA, several GB).
-RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.14.1 torchvision==0.29.1
-COPY libs/core /app/libs/core
-COPY libs/render /app/libs/render
-COPY services/vision /app/services/vision
-RUN pip install /app/libs/core /app/libs/render /app/services/vision
-
+COPY --from=build /opt/labpour /opt/labpour
+ENV PATH=/opt/labpour/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 USER labpour
+WORKDIR /home/labpour
 ENV LABPOUR_VISION_HOST=0.0.0.0 LABPOUR_VISION_PORT=8001 LABPOUR_VISION_STATE_DIR=/var/lib/labpour
 EXPOSE 8001
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=5 \
