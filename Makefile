@@ -5,12 +5,13 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-DISTS := libs/core[geometry] libs/render[scene] services/pour-planner[sim,report] services/robot-gateway[calibrate] services/vision[train] services/orchestrator[report]
+DISTS := libs/core[geometry] libs/render[scene] services/pour-planner[sim,report] services/robot-gateway[calibrate] services/vision[train] services/orchestrator[report,postgres]
 # This machine's pip configuration names local wheel folders that may not exist; pip warns once per package.
 PIP_NOISE := { grep -v "^WARNING: Location 'file://" || true; }
 INSTALL_INPUTS := Makefile requirements-dev.txt $(wildcard libs/*/pyproject.toml) $(wildcard services/*/pyproject.toml)
 
-.PHONY: venv test test-all test-slow demo up down status bench lint clean vision-retrain planner-pool planner-report
+.PHONY: venv test test-all test-slow demo up down status bench lint clean vision-retrain planner-pool planner-report \
+	compose-test
 
 venv: $(STAMP)
 
@@ -43,6 +44,11 @@ down:
 
 status: venv
 	$(PY) -m labpour.core.stack status
+
+# Long, and not part of `make test`: builds every image, then runs the stack, the demo and a down / up on a
+# Docker engine (one it starts if none answers), and removes all of it (scripts/compose/compose-test.sh).
+compose-test:
+	scripts/compose/compose-test.sh
 
 bench: venv
 	$(PY) -m bench

@@ -2,9 +2,11 @@
 
     python trim_venv.py /opt/labpour
 
-- the test suites that numpy and scipy ship inside their packages;
+- the test suites that numpy and scipy ship inside their packages, numpy's C headers, examples, SIMD test
+  module and Fortran wrapper generator (f2py), and type stubs (*.pyi) of every package;
 - headers, static libraries, CMake and pkg-config files of the cmeel wheels (pinocchio and its C++ libraries);
-- pybullet's bundled example data, gym environments and examples (the gateway loads its own URDFs);
+- pybullet's bundled example data, gym environments, examples and EGL renderer plugin (the gateway loads its
+  own URDFs and simulates without rendering);
 - pip, setuptools and wheel (nothing is installed at run time);
 - shared libraries that wheels ship two or three times under their soname aliases (wheels cannot hold
   symlinks): identical copies become symlinks to one file.
@@ -45,13 +47,19 @@ def trim(venv: Path) -> dict[str, int]:
     for package in ("numpy", "scipy"):
         drop(f"{package} tests", sorted((site / package).rglob("tests"), key=lambda p: -len(p.parts))
              if (site / package).is_dir() else [])
+    numpy = site / "numpy"
+    drop("numpy headers, examples, f2py", [numpy / "_core" / "include", numpy / "random" / "_examples", numpy / "f2py",
+                                           *numpy.glob("_core/_simd.*.so"), *(site / "bin").glob("f2py*"),
+                                           *(venv / "bin").glob("f2py*"), *(venv / "bin").glob("numpy-config")])
+    drop("type stubs", list(site.rglob("*.pyi")))
     prefix = site / "cmeel.prefix"
     if prefix.is_dir():
         drop("cmeel headers and build files",
              [prefix / "include", prefix / "share" / "doc", *prefix.glob("lib*/cmake"), *prefix.glob("lib*/pkgconfig"),
               *prefix.glob("lib*/*.a")])
     drop("pybullet data and examples", [site / name for name in
-                                        ("pybullet_data", "pybullet_envs", "pybullet_examples", "pybullet_robots")])
+                                        ("pybullet_data", "pybullet_envs", "pybullet_examples", "pybullet_robots")]
+         + list(site.glob("eglRenderer.cpython-*.so")))
     drop("pip, setuptools, wheel", [p for pattern in ("pip", "pip-*", "setuptools", "setuptools-*", "_distutils_hack",
                                                       "distutils-precedence.pth", "pkg_resources", "wheel", "wheel-*")
                                     for p in site.glob(pattern)] + [p for p in (venv / "bin").glob("pip*")])

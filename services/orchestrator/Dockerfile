@@ -10,7 +10,8 @@ RUN python -m venv /opt/labpour
 COPY libs/core /src/libs/core
 COPY services/orchestrator /src/services/orchestrator
 COPY scripts/compose/trim_venv.py /src/trim_venv.py
-# EXTRAS: "[report]" builds the demo image (compose service demo): matplotlib and pillow for its report.
+# EXTRAS: "[report]" builds the demo image (compose service demo: matplotlib and pillow for its report),
+# "[postgres]" adds the PostgreSQL driver for a run store other than SQLite.
 ARG EXTRAS=""
 RUN /opt/labpour/bin/pip install /src/libs/core "/src/services/orchestrator${EXTRAS}" \
  && /opt/labpour/bin/python /src/trim_venv.py /opt/labpour

@@ -15,8 +15,10 @@ RUN /opt/labpour/bin/pip install /src/libs/core /src/libs/render /src/services/r
  && /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
 
 FROM ${BASE_IMAGE}
-# libatomic1: Dr.Jit (Mitsuba, the camera renderer) links it; the wheels bundle every other library.
-RUN apt-get update && apt-get install -y --no-install-recommends libatomic1 && rm -rf /var/lib/apt/lists/*
+# The system libraries the wheels do not bundle: libgomp1 (OpenMP) for pinocchio, libatomic1 for Dr.Jit (Mitsuba,
+# the camera renderer). make compose-test checks that every extension module in the image resolves its libraries.
+RUN apt-get update && apt-get install -y --no-install-recommends libgomp1 libatomic1 \
+ && apt-get clean && rm -rf /var/lib/apt/lists/*
 RUN useradd --create-home --uid 10001 labpour && mkdir -p /var/lib/labpour && chown labpour /var/lib/labpour
 COPY --from=build /opt/labpour /opt/labpour
 ENV PATH=/opt/labpour/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
