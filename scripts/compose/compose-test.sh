@@ -46,7 +46,7 @@ teardown() {
         log "stopping the Docker engine it started (pid $engine_pid)"
         kill "$engine_pid" 2>/dev/null
         for _ in $(seq 60); do kill -0 "$engine_pid" 2>/dev/null || break; sleep 1; done
-        umount -R "$work/engine/data" 2>/dev/null
+        grep -o " $work/engine/[^ ]*" /proc/mounts | sort -r | xargs -r umount 2>/dev/null  # what it left mounted
     fi
     rm -rf "$work"
     if ((${#timings[@]})); then
@@ -99,6 +99,7 @@ services:
 EOF
 compose() { nice -n 5 "${compose_cmd[@]}" -p "$PROJECT" -f "$ROOT/compose.yaml" -f "$work/override.yaml" "$@"; }
 export DOCKER_BUILDKIT=0 COMPOSE_DOCKER_CLI_BUILD=0  # the legacy builder: no BuildKit on old engines
+export COMPOSE_HTTP_TIMEOUT=${COMPOSE_HTTP_TIMEOUT:-300}  # v1 gives up on a busy engine after 60 s
 
 for port in 8000 8001 8002 8003 29999 30001 30002 30003 30004; do
     if (echo >"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then fail "127.0.0.1:$port is in use (make down?)"; fi
@@ -140,14 +141,15 @@ phase "check shared libraries" check_libraries
 
 # ---------------------------------------------------------------- 5. up, healthy, non-root
 SERVICES=(vision pour-planner robot-gateway orchestrator)
-container_of() { compose ps -q "$1"; }
+container_of() { compose ps -a -q "$1"; }  # -a: an exited container too
 wait_healthy() {
     local deadline=$((SECONDS + HEALTH_TIMEOUT_S)) service status
     for service in "${SERVICES[@]}"; do
         while :; do
-            status=$(docker inspect -f '{{.State.Health.Status}}' "$(container_of "$service")" 2>/dev/null || echo missing)
-            [[ $status == healthy ]] && break
-            if ((SECONDS > deadline)) || [[ $status == unhealthy ]]; then
+            status=$(docker inspect -f '{{.State.Status}}/{{.State.Health.Status}}' "$(container_of "$service")" \
+                     2>/dev/null || echo missing)
+            [[ $status == running/healthy ]] && break
+            if ((SECONDS > deadline)) || [[ $status == exited/* || $status == */unhealthy ]]; then
                 compose logs --tail 30 "$service"; fail "$service is $status after $HEALTH_TIMEOUT_S s"
             fi
             sleep 2

@@ -21,7 +21,7 @@ rm -f "$root.log"
 
 cp /usr/local/share/ca-certificates/*.crt "$root/usr/local/share/ca-certificates/" 2>/dev/null || true
 cp /etc/resolv.conf "$root/etc/resolv.conf"
-chroot "$root" update-ca-certificates >/dev/null
+chroot "$root" update-ca-certificates >/dev/null 2>&1
 chroot "$root" python3 -m venv /opt/python
 chroot "$root" apt-get clean
 # As Debian's own container images: apt keeps no package caches (an image layer would hold them).

@@ -2,8 +2,9 @@
 
     python trim_venv.py /opt/labpour
 
-- the test suites that numpy and scipy ship inside their packages, numpy's C headers, examples, SIMD test
-  module and Fortran wrapper generator (f2py), and type stubs (*.pyi) of every package;
+- the test suites that numpy and scipy ship inside their packages, numpy's C headers, examples and SIMD test
+  module, and type stubs (*.pyi) of every package (numpy.f2py stays: `from numpy import *`, which scipy
+  does, imports it);
 - headers, static libraries, CMake and pkg-config files of the cmeel wheels (pinocchio and its C++ libraries);
 - pybullet's bundled example data, gym environments, examples and EGL renderer plugin (the gateway loads its
   own URDFs and simulates without rendering);
@@ -48,9 +49,8 @@ def trim(venv: Path) -> dict[str, int]:
         drop(f"{package} tests", sorted((site / package).rglob("tests"), key=lambda p: -len(p.parts))
              if (site / package).is_dir() else [])
     numpy = site / "numpy"
-    drop("numpy headers, examples, f2py", [numpy / "_core" / "include", numpy / "random" / "_examples", numpy / "f2py",
-                                           *numpy.glob("_core/_simd.*.so"), *(site / "bin").glob("f2py*"),
-                                           *(venv / "bin").glob("f2py*"), *(venv / "bin").glob("numpy-config")])
+    drop("numpy headers, examples", [numpy / "_core" / "include", numpy / "random" / "_examples",
+                                     *numpy.glob("_core/_simd.*.so")])
     drop("type stubs", list(site.rglob("*.pyi")))
     prefix = site / "cmeel.prefix"
     if prefix.is_dir():

@@ -9,9 +9,10 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN python -m venv /opt/labpour
 COPY libs/core /src/libs/core
 COPY services/pour-planner /src/services/pour-planner
+RUN /opt/labpour/bin/pip install /src/libs/core /src/services/pour-planner
+# Trimmed in a layer of its own: only /opt/labpour goes into the image, and a change here reuses the install.
 COPY scripts/compose/trim_venv.py /src/trim_venv.py
-RUN /opt/labpour/bin/pip install /src/libs/core /src/services/pour-planner \
- && /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
+RUN /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
 
 FROM ${BASE_IMAGE}
 RUN useradd --create-home --uid 10001 labpour && mkdir -p /var/lib/labpour && chown labpour /var/lib/labpour

@@ -10,9 +10,10 @@ RUN python -m venv /opt/labpour
 COPY libs/core /src/libs/core
 COPY libs/render /src/libs/render
 COPY services/robot-gateway /src/services/robot-gateway
+RUN /opt/labpour/bin/pip install /src/libs/core /src/libs/render /src/services/robot-gateway
+# Trimmed in a layer of its own: only /opt/labpour goes into the image, and a change here reuses the install.
 COPY scripts/compose/trim_venv.py /src/trim_venv.py
-RUN /opt/labpour/bin/pip install /src/libs/core /src/libs/render /src/services/robot-gateway \
- && /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
+RUN /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
 
 FROM ${BASE_IMAGE}
 # The system libraries the wheels do not bundle: libgomp1 (OpenMP) for pinocchio, libatomic1 for Dr.Jit (Mitsuba,

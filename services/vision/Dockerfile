@@ -10,9 +10,10 @@ RUN python -m venv /opt/labpour
 COPY libs/core /src/libs/core
 COPY libs/render /src/libs/render
 COPY services/vision /src/services/vision
+RUN /opt/labpour/bin/pip install /src/libs/core /src/libs/render /src/services/vision
+# Trimmed in a layer of its own: only /opt/labpour goes into the image, and a change here reuses the install.
 COPY scripts/compose/trim_venv.py /src/trim_venv.py
-RUN /opt/labpour/bin/pip install /src/libs/core /src/libs/render /src/services/vision \
- && /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
+RUN /opt/labpour/bin/python /src/trim_venv.py /opt/labpour
 
 FROM ${BASE_IMAGE}
 RUN useradd --create-home --uid 10001 labpour && mkdir -p /var/lib/labpour && chown labpour /var/lib/labpour
