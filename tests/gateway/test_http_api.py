@@ -292,7 +292,7 @@ def test_reset_can_start_containers_at_other_volumes(client: TestClient) -> None
 def test_unreachable_pour_plan_is_422_before_any_motion(client: TestClient) -> None:
     plan = pour_plan(client.get("/cell").json())
     for w in plan["trajectory"]["waypoints"][5:]:
-        w["tcp_pose"][0] += 2.0  # half-way through, the container would have to be 2 m away
+        w["tcp_pose"][0] += 0.8  # half-way through, the container would have to be 0.8 m further out
     response = submit(client, {"kind": "pour", "plan": plan, "source": "media_bottle", "receiver": "flask_1"})
     assert response.status_code == 422
     assert "not reachable" in response.json()["detail"]

@@ -23,7 +23,7 @@ from labpour.core.auth import require_token_for_mutations
 from labpour.core.idempotency import IdempotencyStore
 from labpour.core.middleware import KitMiddleware
 from labpour.core.observability import ServiceMetrics, configure_logging
-from labpour.core.problems import Problem, install_problem_handlers
+from labpour.core.problems import PROBLEM_MEDIA_TYPE, Problem, install_problem_handlers
 from labpour.core.settings import ServiceSettings
 
 # A readiness check returns None when ready, or a human-readable reason why not.
@@ -32,13 +32,46 @@ ServiceLifespan = Callable[[FastAPI], AbstractAsyncContextManager[None]]
 
 log = logging.getLogger("labpour.app")
 
-PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
-    code: {"model": Problem, "content": {"application/problem+json": {}}, "description": desc}
-    for code, desc in {
-        401: "Missing or invalid bearer token", 409: "Conflict (e.g. Idempotency-Key reused with another body)",
-        413: "Body too large", 422: "Validation error naming the field",
-    }.items()
+PROBLEM_DESCRIPTIONS: dict[int, str] = {
+    400: "Malformed request: a body that is not UTF-8 or not JSON, or a required header missing or malformed",
+    401: "Missing or invalid bearer token",
+    404: "Not found: the body names the path or query parameter",
+    409: "Conflict (e.g. Idempotency-Key reused with another body, or the resource's state forbids the action)",
+    413: "Body too large",
+    422: "Validation error naming the field",
+    503: "A service or store this one depends on is unavailable",
 }
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for problem+json statuses a route answers besides the kit's (PROBLEM_RESPONSES)."""
+    return {status: {"model": Problem, "description": PROBLEM_DESCRIPTIONS[status]} for status in statuses}
+
+
+# Every route of a service's routers can answer these (body parsing, auth, idempotency, body limit, validation).
+PROBLEM_RESPONSES = problem_responses(400, 401, 409, 413, 422)
+
+
+def _problems_as_problem_json(app: FastAPI) -> None:
+    """Document problem responses under application/problem+json (the media type they are sent with), with the
+    Problem schema; FastAPI would list them as application/json."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = generate()
+        for operations in schema.get("paths", {}).values():
+            for operation in operations.values():
+                for response in operation.get("responses", {}).values():
+                    content = response.get("content", {})
+                    body = content.get("application/json", {})
+                    if body.get("schema", {}).get("$ref", "").endswith("/Problem"):
+                        content.pop("application/json")
+                        content[PROBLEM_MEDIA_TYPE] = body
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 class Health(BaseModel):
@@ -123,6 +156,7 @@ def create_app(
     for router in routers:
         app.include_router(router, dependencies=[Depends(require_token_for_mutations)], responses=PROBLEM_RESPONSES)
 
+    _problems_as_problem_json(app)
     app.add_middleware(
         KitMiddleware,
         metrics=app.state.metrics,

@@ -1,12 +1,17 @@
-"""Helpers for tests: serve an app on a free loopback port in a background thread."""
+"""Helpers for tests: serve an app on a free loopback port in a background thread; fuzz it with schemathesis."""
 
 from __future__ import annotations
 
+import json
 import socket
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
 
 import uvicorn
 from fastapi import FastAPI
@@ -36,3 +41,29 @@ def serve_app(app: FastAPI, host: str = "127.0.0.1", timeout_s: float = 15.0) ->
     finally:
         server.should_exit = True
         thread.join(timeout_s)
+
+
+# The fuzz checks a service must pass: schemathesis's defaults but positive_data_acceptance, which expects every
+# schema-valid request to succeed; the services rightly answer 422 to what a schema cannot say (an unknown
+# container name, a target beyond what the simulation pool covers, a volume above a flask's capacity).
+FUZZ_EXCLUDED_CHECKS = ("positive_data_acceptance",)
+
+
+def run_schemathesis(base_url: str, *, token: str | None, max_examples: int, seed: int, report_path: Path,
+                     timeout_s: float = 600.0, extra_args: Sequence[str] = ()) -> dict[str, Any]:
+    """Fuzz a live service with the schemathesis CLI (its default checks but FUZZ_EXCLUDED_CHECKS, every phase
+    including stateful links); return its JSON run report (``test_cases``, ``failures``, ``running_time``)."""
+    command = [sys.executable, "-c", "import sys; from schemathesis.cli import schemathesis; sys.exit(schemathesis())",
+               "run", f"{base_url}/openapi.json", "--max-examples", str(max_examples), "--seed", str(seed),
+               "--exclude-checks", ",".join(FUZZ_EXCLUDED_CHECKS), "--no-color", "--workers", "1",
+               "--request-timeout", "60", "--report", "json", "--report-json-path", str(report_path), *extra_args]
+    if token:
+        command += ["--header", f"Authorization: Bearer {token}"]
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s, cwd=report_path.parent,
+                               check=False)
+    if not report_path.exists():
+        raise RuntimeError(f"schemathesis wrote no report (exit {completed.returncode}): {completed.stdout[-2000:]}"
+                           f"{completed.stderr[-2000:]}")
+    report: dict[str, Any] = json.loads(report_path.read_text())
+    report["output_tail"] = completed.stdout[-6000:]
+    return report

@@ -10,11 +10,14 @@ from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Header, Query, Request
+from fastapi import Path as FastAPIPath
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from pydantic import ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
 from labpour.core.app import create_app as create_service_app
+from labpour.core.app import problem_responses
 from labpour.core.clients import ServiceError
 from labpour.core.contracts.orchestrator import (
     TERMINAL_STATUSES,
@@ -37,7 +40,7 @@ from labpour.core.contracts.orchestrator import (
 from labpour.core.contracts.planner import PlanPourResponse
 from labpour.core.idempotency import IDEMPOTENCY_HEADER
 from labpour.core.problems import ProblemError
-from labpour.orchestrator import __version__
+from labpour.orchestrator import __version__, layout
 from labpour.orchestrator import inventory as inv
 from labpour.orchestrator.belief import entered_sd_ml
 from labpour.orchestrator.engine import Engine
@@ -60,6 +63,10 @@ SERVICE_NAME = "orchestrator"
 router = APIRouter()
 # Journal internals, and the full pour plan (thousands of waypoints: GET /runs/{id}/steps/{index}/plan).
 HIDDEN_RESULT_KEYS = frozenset({"job", "needs_new_key", "plan"})
+# Integers from the path and query are bounded before they reach the database (SQLite holds 64-bit integers).
+MAX_STEP_INDEX = 9_999  # a run has a few hundred steps at most
+MAX_OFFSET = 1_000_000_000
+MAX_EVENT_ID = 2**63 - 1
 
 
 # ---- views ----------------------------------------------------------------------------------------------
@@ -98,6 +105,7 @@ def run_view(session: Any, run: RunRow, engine: Engine | None = None) -> Run:
 def workflow_info(wf: Workflow) -> WorkflowInfo:
     return WorkflowInfo(
         id=wf.id, name=wf.name, description=wf.description, parameters=wf.parameters,
+        parameter_schema=wf.parameter_model.model_json_schema(),
         flask_requirements=[c.describe() for c in wf.flask_requirements], modules=list(wf.modules),
         steps=[WorkflowStep(id=s.id, module=s.module, kind=s.kind, description=s.description,
                             preconditions=[c.describe() for c in s.preconditions],
@@ -131,36 +139,41 @@ def _flask_fits(wf: Workflow, row: InventoryRow, parameters: dict[str, Any]) -> 
     return None
 
 
-def _check_parameters(wf: Workflow, parameters: dict[str, Any], flask: InventoryRow | None) -> dict[str, Any]:
-    merged = dict(parameters)
-    for key, value in parameters.items():
-        if key not in wf.parameters:
-            known = ", ".join(wf.parameters) or "none"
-            raise ProblemError(422, f"{wf.id} has no parameter {key!r} (known: {known})", field=f"body.parameters.{key}")
-        if isinstance(wf.parameters[key], float | int) and (not isinstance(value, int | float) or isinstance(value, bool)):
-            raise ProblemError(422, f"{key} must be a number", field=f"body.parameters.{key}")
-        if isinstance(value, float | int) and value < 0:
-            raise ProblemError(422, f"{key} must not be negative", field=f"body.parameters.{key}")
-    full = {**wf.parameters, **merged}
-    if flask is not None:
-        for key in VOLUME_PARAMETERS:
-            if key in full and full[key] <= 0:
-                raise ProblemError(422, f"{key} must be greater than 0 mL", field=f"body.parameters.{key}")
-            if key in full and flask.capacity_ml is not None and full[key] > flask.capacity_ml:
-                raise ProblemError(422, f"{key} = {full[key]} mL exceeds the capacity of {flask.name} "
-                                        f"({flask.container}, {flask.capacity_ml:g} mL)", field=f"body.parameters.{key}")
-        added = sum(full.get(k, 0.0) for k in ("media_ml", "trypsin_ml"))
-        if flask.capacity_ml is not None and added > flask.capacity_ml:
-            raise ProblemError(422, f"media_ml + trypsin_ml = {added} mL exceeds the capacity of {flask.name} "
-                                    f"({flask.capacity_ml:g} mL)", field="body.parameters")
-    if "trypsin_ml" in full and not 1.0 <= full["trypsin_ml"] <= 10.0:
-        raise ProblemError(422, "trypsin_ml must be 1–10 mL (the bottle dispenser's range)",
-                           field="body.parameters.trypsin_ml")
-    return merged
+def _parse_parameters(wf: Workflow, parameters: dict[str, Any]) -> dict[str, Any]:
+    """The run's parameters (defaults and overrides), checked against the workflow's parameter schema; 422 naming
+    the first offending field."""
+    try:
+        checked = wf.parameter_model.model_validate(parameters)
+    except ValidationError as exc:
+        errors = [(".".join(["body.parameters", *(str(part) for part in e["loc"])]), e["msg"]) for e in exc.errors()]
+        detail = "; ".join(f"{field}: {reason}" for field, reason in errors)
+        raise ProblemError(422, f"Invalid parameters for {wf.id}: {detail}", field=errors[0][0],
+                           title="Unprocessable Content", type="urn:labpour:problem:validation",
+                           parameter_schema=wf.parameter_model.model_json_schema()) from None
+    return checked.model_dump()
+
+
+def _check_capacities(session: Any, full: dict[str, Any], flask: InventoryRow) -> None:
+    """The volumes a run pours fit its flask and the bottles they come from; 422 naming the parameter."""
+    for key, role in VOLUME_PARAMETERS.items():
+        if key not in full:
+            continue
+        if flask.capacity_ml is not None and full[key] > flask.capacity_ml:
+            raise ProblemError(422, f"{key} = {full[key]:g} mL exceeds the capacity of {flask.name} "
+                                    f"({flask.container}, {flask.capacity_ml:g} mL)", field=f"body.parameters.{key}")
+        bottle = session.get(InventoryRow, layout.FIXED_ROLES[role]) if role is not None else None
+        if bottle is not None and bottle.capacity_ml is not None and full[key] > bottle.capacity_ml:
+            raise ProblemError(422, f"{key} = {full[key]:g} mL exceeds the capacity of {bottle.name}, the bottle it is "
+                                    f"poured from ({bottle.container}, {bottle.capacity_ml:g} mL)",
+                               field=f"body.parameters.{key}")
+    added = sum(full.get(k, 0.0) for k in ("media_ml", "trypsin_ml"))
+    if flask.capacity_ml is not None and added > flask.capacity_ml:
+        raise ProblemError(422, f"media_ml + trypsin_ml = {added:g} mL exceeds the capacity of {flask.name} "
+                                f"({flask.capacity_ml:g} mL)", field="body.parameters")
 
 
 @router.post("/runs", status_code=202, response_model=RunAccepted, tags=["runs"],
-             summary="Start a workflow run (queued until the robot is free)")
+             summary="Start a workflow run (queued until the robot is free)", responses=problem_responses(503))
 async def create_run(body: RunCreate, request: Request,
                      idempotency_key: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER)] = None) -> JSONResponse:
     store, engine, handlers = _state(request)
@@ -168,6 +181,7 @@ async def create_run(body: RunCreate, request: Request,
     if wf is None:
         raise ProblemError(422, f"Unknown workflow {body.workflow!r} (known: {', '.join(WORKFLOWS)})",
                            field="body.workflow")
+    full_parameters = _parse_parameters(wf, body.parameters)
     if idempotency_key:
         with store.read() as session:
             existing = session.scalar(select(RunRow).where(RunRow.idempotency_key == idempotency_key))
@@ -191,7 +205,8 @@ async def create_run(body: RunCreate, request: Request,
             flask = next((c for c in candidates if _flask_fits(wf, c, body.parameters) is None), None)
             if flask is None:
                 raise ProblemError(422, f"No flask in the incubator that {wf.id} can take", field="body.flask")
-        parameters = _check_parameters(wf, body.parameters, flask)
+        _check_capacities(session, full_parameters, flask)
+        parameters = {key: full_parameters[key] for key in body.parameters}
         steps = wf.steps(parameters)
         run = RunRow(id=new_id("run"), seq=store.next_run_seq(session), idempotency_key=idempotency_key,
                      workflow=wf.id, flask=flask.name, parameters=parameters, roles={},
@@ -212,7 +227,8 @@ def _accepted(run: RunRow) -> JSONResponse:
     return JSONResponse(body.model_dump(), status_code=202, headers={"Location": f"/runs/{run.id}"})
 
 
-@router.get("/runs/{run_id}", response_model=Run, tags=["runs"], summary="A run: state, progress, step results")
+@router.get("/runs/{run_id}", response_model=Run, tags=["runs"], summary="A run: state, progress, step results",
+            responses=problem_responses(404))
 async def get_run(run_id: str, request: Request) -> Response:
     store, engine, _ = _state(request)
     cache: RunViewCache = request.app.state.run_views
@@ -249,7 +265,8 @@ class RunViewCache:
 @router.get("/runs", response_model=RunList, tags=["runs"], summary="Runs, newest first, with filters")
 def list_runs(request: Request, status: RunStatus | None = None, workflow: str | None = None,
               flask: str | None = None, created_after: str | None = None,
-              limit: Annotated[int, Query(ge=1, le=500)] = 50, offset: Annotated[int, Query(ge=0)] = 0) -> RunList:
+              limit: Annotated[int, Query(ge=1, le=500)] = 50,
+              offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> RunList:
     store, engine, _ = _state(request)
     if workflow is not None and workflow not in WORKFLOWS:
         raise ProblemError(422, f"Unknown workflow {workflow!r}", field="query.workflow")
@@ -269,8 +286,8 @@ def list_runs(request: Request, status: RunStatus | None = None, workflow: str |
 
 
 @router.post("/runs/{run_id}/cancel", response_model=Run, tags=["runs"],
-             summary="Cancel: at once while queued, else at the next safe point (never mid-pour)",
-             responses={409: {"description": "The run has finished"}})
+             summary="Cancel: at once while queued, else at the next safe point (never mid-pour); 409 once finished",
+             responses=problem_responses(404))
 def cancel_run(run_id: str, request: Request) -> Run:
     store, engine, _ = _state(request)
     with store.write() as session:
@@ -301,19 +318,21 @@ def _operator(run_id: str, request: Request, action: str, body: OperatorAction |
 
 
 @router.post("/runs/{run_id}/resume", response_model=Run, tags=["operator"],
-             summary="Resume a run waiting for an operator (retries the step that stopped it)")
+             summary="Resume a run waiting for an operator (retries the step that stopped it)",
+             responses=problem_responses(404))
 def resume_run(run_id: str, request: Request, body: OperatorAction | None = None) -> Run:
     return _operator(run_id, request, "resume", body)
 
 
 @router.post("/runs/{run_id}/abort", response_model=Run, tags=["operator"],
-             summary="Abort a run waiting for an operator (finishedWithError)")
+             summary="Abort a run waiting for an operator (finishedWithError)", responses=problem_responses(404))
 def abort_run(run_id: str, request: Request, body: OperatorAction | None = None) -> Run:
     return _operator(run_id, request, "abort", body)
 
 
 @router.get("/runs/{run_id}/events", tags=["runs"], summary="Server-Sent Events of a run (resumes at Last-Event-ID)",
-            response_class=StreamingResponse)
+            response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}}}, **problem_responses(404)})
 async def run_events(run_id: str, request: Request,
                      last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None) -> StreamingResponse:
     store, _, _ = _state(request)
@@ -323,6 +342,9 @@ async def run_events(run_id: str, request: Request,
         after = int(last_event_id) if last_event_id else 0
     except ValueError as exc:
         raise ProblemError(422, "Last-Event-ID must be an event id", field="header.Last-Event-ID") from exc
+    if not 0 <= after <= MAX_EVENT_ID:
+        raise ProblemError(422, f"Last-Event-ID must be an event id in [0, {MAX_EVENT_ID}]",
+                           field="header.Last-Event-ID")
 
     async def stream() -> AsyncIterator[bytes]:
         nonlocal after
@@ -351,8 +373,9 @@ async def run_events(run_id: str, request: Request,
 
 
 @router.get("/runs/{run_id}/steps/{index}/plan", response_model=PlanPourResponse, tags=["runs"],
-            summary="The full pour plan a plan step received from the planner (trajectory included)")
-def step_plan(run_id: str, index: int, request: Request) -> Response:
+            summary="The full pour plan a plan step received from the planner (trajectory included)",
+            responses=problem_responses(404))
+def step_plan(run_id: str, index: Annotated[int, FastAPIPath(ge=0, le=MAX_STEP_INDEX)], request: Request) -> Response:
     store, _, _ = _state(request)
     with store.read() as session:
         _get_run(session, run_id)
@@ -363,7 +386,8 @@ def step_plan(run_id: str, index: int, request: Request) -> Response:
 
 
 @router.get("/runs/{run_id}/images/{name}", tags=["runs"], summary="An image a step recorded (PNG)",
-            response_class=FileResponse)
+            response_class=FileResponse,
+            responses={200: {"content": {"image/png": {}}}, **problem_responses(404)})
 def run_image(run_id: str, name: str, request: Request) -> FileResponse:
     _, _, handlers = _state(request)
     path = handlers.image_path(run_id, name)
@@ -375,7 +399,7 @@ def run_image(run_id: str, name: str, request: Request) -> FileResponse:
 # ---- inventory -------------------------------------------------------------------------------------------
 
 @router.get("/inventory", response_model=Inventory, tags=["inventory"],
-            summary="Flasks, bottles, waste: location, contents, volume, cap")
+            summary="Flasks, bottles, waste: location, contents, volume, cap", responses=problem_responses(503))
 async def get_inventory(request: Request) -> Inventory:
     store, _, handlers = _state(request)
     try:
@@ -388,7 +412,7 @@ async def get_inventory(request: Request) -> Inventory:
 
 
 @router.patch("/inventory/{name}", response_model=InventoryItem, tags=["inventory"],
-              summary="Correct what the record says about an object (journalled)")
+              summary="Correct what the record says about an object (journalled)", responses=problem_responses(404))
 def correct_inventory(name: str, body: InventoryCorrection, request: Request) -> InventoryItem:
     store, _, _ = _state(request)
     changes = body.model_dump(exclude_none=True, exclude={"note"})
@@ -449,7 +473,7 @@ def put_inventory(name: str, body: InventoryEntry, request: Request) -> Inventor
 
 @router.post("/inventory/sync", response_model=Inventory, tags=["inventory"],
              summary="Replace the record with the cell's state as the robot gateway reports it",
-             responses={409: {"description": "A run holds the cell"}})
+             responses=problem_responses(503))
 async def sync_inventory(request: Request) -> Inventory:
     store, _, handlers = _state(request)
     with store.read() as session:
@@ -483,7 +507,8 @@ def list_workflows() -> WorkflowList:
     return WorkflowList(workflows=[workflow_info(w) for w in WORKFLOWS.values()])
 
 
-@router.get("/workflows/{workflow_id}", response_model=WorkflowInfo, tags=["workflows"])
+@router.get("/workflows/{workflow_id}", response_model=WorkflowInfo, tags=["workflows"],
+            responses=problem_responses(404))
 def get_workflow(workflow_id: str) -> WorkflowInfo:
     wf = WORKFLOWS.get(workflow_id)
     if wf is None:

@@ -48,6 +48,37 @@ class StepOutcome:
     skipped: str | None = None  # why the step had nothing to do (then no effects apply)
 
 
+# Where a container of a run rests out of harm's way; anywhere else (holder, decapper, microscope, gripper) it is
+# part of a run that stopped halfway.
+RESTING_LOCATIONS = frozenset({*layout.INCUBATOR_SLOTS, *layout.STORAGE_SLOTS, layout.HEATER_PLATE,
+                               layout.WASH_STATION, layout.WASTE_LOCATION})
+
+
+def exposed_containers(session: Any, run: RunRow) -> list[dict[str, Any]]:
+    """The run's containers that are open or away from a resting place, as the inventory records them."""
+    out = []
+    for name in dict.fromkeys((run.roles or {"flask": run.flask}).values()):
+        row = session.get(InventoryRow, name)
+        if row is None or row.kind == "waste" or row.kind == "reservoir":
+            continue
+        if not row.capped or row.location not in RESTING_LOCATIONS:
+            out.append({"name": row.name, "location": row.location, "capped": bool(row.capped),
+                        "contents": row.contents, "volume_ml": round(float(row.volume_ml), 1)})
+    return out
+
+
+def operator_instructions(run_id: str, exposed: list[dict[str, Any]]) -> str:
+    """The cell's state and what a person must do, for a run that stops between steps (docs/orchestrator.md)."""
+    if not exposed:
+        return (f"Cell: every container of the run is capped and at rest. Fix the cause and POST /runs/{run_id}/resume "
+                f"(the step is tried again), or POST /runs/{run_id}/abort.")
+    state = "; ".join(f"{c['name']} ({c['contents']}, {c['volume_ml']:g} mL) is "
+                      f"{'capped' if c['capped'] else 'OPEN'} at {c['location']}" for c in exposed)
+    return (f"Cell: {state}. Either fix the cause and POST /runs/{run_id}/resume (the step is tried again and the run "
+            f"goes on from here), or cap the open containers, put the flask back in the incubator and the bottles in "
+            f"their places, record what you did with PATCH /inventory/{{name}}, and POST /runs/{run_id}/abort.")
+
+
 def skip(reason: str) -> StepOutcome:
     return StepOutcome(result={"skipped": reason}, skipped=reason)
 
@@ -306,9 +337,11 @@ class Engine:
             run = session.get(RunRow, run_id)
             if run is None or run.status in TERMINAL_STATUSES:
                 return
+            exposed = exposed_containers(session, run)
+            reason = f"{reason}. {operator_instructions(run_id, exposed)}"
             run.status = "waitingForOperator"
             run.reason = reason
-            self.store.add_event(session, run_id, "run.waitingForOperator", {"reason": reason})
+            self.store.add_event(session, run_id, "run.waitingForOperator", {"reason": reason, "exposed": exposed})
         log.warning("run %s waits for an operator: %s", run_id, reason)
 
     # ---- operator actions (called by the API) ----------------------------------------------------------

@@ -25,6 +25,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from labpour.core.contracts.orchestrator import (
+    AnalyzeGrowthParameters,
+    ChangeMediaParameters,
+    PassageParameters,
+    WorkflowParameters,
+)
 from labpour.orchestrator import layout
 
 
@@ -76,10 +82,15 @@ class Workflow:
     id: str
     name: str
     description: str
-    parameters: dict[str, Any]
+    parameter_model: type[WorkflowParameters]  # the parameters' schema: names, types, ranges, defaults
     flask_requirements: tuple[Condition, ...]
     modules: tuple[str, ...]
     build: Callable[[dict[str, Any]], list[Step]]
+
+    @property
+    def parameters(self) -> dict[str, Any]:
+        """The parameters' defaults."""
+        return self.parameter_model().model_dump()
 
     def steps(self, parameters: dict[str, Any]) -> list[Step]:
         return self.build({**self.parameters, **parameters})
@@ -365,18 +376,18 @@ CELLS_IN_INCUBATOR = (Condition("flask", "kind", "==", "flask"), Condition("flas
 WORKFLOWS: dict[str, Workflow] = {w.id: w for w in [
     Workflow("analyze-growth", "A: analyse cell growth",
              "Take the flask from the incubator, image it under the microscope, measure confluence, put it back.",
-             {}, CELLS_IN_INCUBATOR, ("take-from-incubator", "analyse-cells", "return-to-incubator"),
+             AnalyzeGrowthParameters, CELLS_IN_INCUBATOR, ("take-from-incubator", "analyse-cells", "return-to-incubator"),
              _analyze_growth),
     Workflow("change-media", "B: change media",
              "Remove spent media, wash with washing solution, discard it, add fresh media (paper: 30 mL and 60 mL).",
-             {"wash_ml": 30.0, "media_ml": 60.0, "media_celsius": 37.0, "heat_wait_s": 60.0},
+             ChangeMediaParameters,
              (*CELLS_IN_INCUBATOR, Condition("flask", "volume_ml", ">", 0)),
              ("take-from-incubator", "analyse-cells", "decap", "remove-liquid", "add-liquid",
               "remove-liquid", "add-liquid", "cap", "return-to-incubator"),
              _change_media),
     Workflow("passage", "C: passage",
              "Change media with trypsin, split the cell suspension into three empty flasks, incubate all three.",
-             {"wash_ml": 30.0, "media_ml": 60.0, "trypsin_ml": 3.75, "media_celsius": 37.0, "heat_wait_s": 60.0},
+             PassageParameters,
              (*CELLS_IN_INCUBATOR, Condition("flask", "volume_ml", ">", 0)),
              ("take-from-incubator", "analyse-cells", "decap", "remove-liquid", "add-liquid",
               "remove-liquid", "add-trypsin", "add-liquid", "get-empty-flasks", "split-into-three", "cap",
@@ -384,5 +395,6 @@ WORKFLOWS: dict[str, Workflow] = {w.id: w for w in [
              _passage),
 ]}
 
-# Which parameter is a volume poured into the run's flask (checked against its capacity).
-VOLUME_PARAMETERS = ("wash_ml", "media_ml", "trypsin_ml")
+# Which parameter is a volume poured into the run's flask (checked against its capacity), and the role of the
+# container it comes from (checked against that container's capacity; None: the dispenser, its own range).
+VOLUME_PARAMETERS = {"wash_ml": "wash", "media_ml": "media", "trypsin_ml": None}

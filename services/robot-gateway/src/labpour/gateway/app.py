@@ -16,10 +16,12 @@ import numpy as np
 from fastapi import APIRouter, FastAPI, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from labpour.core.app import create_app as create_service_app
+from labpour.core.app import problem_responses
 from labpour.core.containers import get_container
+from labpour.core.contracts.common import WireRequest
 from labpour.core.contracts.gateway import (
     DeviceJob,
     EmptyJob,
@@ -242,7 +244,8 @@ async def execute(body: ExecuteRequest, request: Request,
                         headers={"Location": f"/executions/{ex.id}"})
 
 
-@router.get("/executions/{execution_id}", response_model=Execution, summary="One execution")
+@router.get("/executions/{execution_id}", response_model=Execution, summary="One execution",
+            responses=problem_responses(404))
 async def get_execution(execution_id: str, request: Request) -> Execution:
     gw = _gateway(request)
     ex = gw.store.get(execution_id)
@@ -251,7 +254,8 @@ async def get_execution(execution_id: str, request: Request) -> Execution:
     return gw.executor.position(ex)
 
 
-@router.get("/executions", summary="Execution by Idempotency-Key, or the latest executions")
+@router.get("/executions", summary="Execution by Idempotency-Key, or the latest executions",
+            response_model=Execution | list[Execution], responses=problem_responses(404))
 async def list_executions(request: Request, idempotency_key: str | None = Query(None),
                           limit: int = Query(50, ge=1, le=1000)) -> Any:
     gw = _gateway(request)
@@ -284,7 +288,7 @@ async def unlock(request: Request) -> dict[str, Any]:
     return {"released": released, "safety_mode": gw.twin.robot.safety_mode}
 
 
-class ResetRequest(BaseModel):
+class ResetRequest(WireRequest):
     seed: int | None = Field(None, ge=0, le=2**31 - 1, description="New seed of the twin's per-pour variations "
                              "(default: keep the current one, so the same pours repeat after a reset).")
     liquid_ml: dict[str, float] = Field({}, description="Start volumes by object name instead of the cell file's "

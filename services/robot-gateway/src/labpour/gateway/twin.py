@@ -16,7 +16,16 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from labpour.core.contracts.gateway import DeviceJob, EmptyJob, PickPlaceJob, PourJob, ScriptJob
+from labpour.core.contracts.gateway import (
+    HEATER_CELSIUS_RANGE,
+    HEATER_WAIT_S_RANGE,
+    TRYPSIN_DOSE_ML_RANGE,
+    DeviceJob,
+    EmptyJob,
+    PickPlaceJob,
+    PourJob,
+    ScriptJob,
+)
 from labpour.core.liquids import density_g_per_ml
 from labpour.gateway.cell import R_TOOL_CONTAINER, UP, Cell, CellError, CellObject
 from labpour.gateway.controller import ProgramRunner
@@ -50,8 +59,9 @@ OPERATIONS: dict[str, dict[str, dict[str, str]]] = {
     "microscope": {"capture": {}},
     "decapper": {"open": {}, "close": {}, "write_register": {"register": "int", "value": "int"},
                  "read_registers": {}},
-    "trypsin_dispenser": {"dose": {"volume_ml": "number 1–10"}},
-    "heater": {"set_temperature": {"celsius": "number 4–45"}, "wait": {"seconds": "number 0–3600"}},
+    "trypsin_dispenser": {"dose": {"volume_ml": "number {:g}–{:g}".format(*TRYPSIN_DOSE_ML_RANGE)}},
+    "heater": {"set_temperature": {"celsius": "number {:g}–{:g}".format(*HEATER_CELSIUS_RANGE)},
+               "wait": {"seconds": "number {:g}–{:g}".format(*HEATER_WAIT_S_RANGE)}},
     "balance": {"tare": {}, "weigh": {}},
 }
 
@@ -264,11 +274,11 @@ class Twin:
                 raise CellError(f"{name} must be a number in [{lo}, {hi}]", f"body.job.args.{name}", 422)
 
         if (job.device, job.operation) == ("trypsin_dispenser", "dose"):
-            number("volume_ml", 1, 10)
+            number("volume_ml", *TRYPSIN_DOSE_ML_RANGE)
         elif (job.device, job.operation) == ("heater", "set_temperature"):
-            number("celsius", 4, 45)
+            number("celsius", *HEATER_CELSIUS_RANGE)
         elif (job.device, job.operation) == ("heater", "wait"):
-            number("seconds", 0, 3600)
+            number("seconds", *HEATER_WAIT_S_RANGE)
         elif (job.device, job.operation) == ("decapper", "write_register"):
             reg, val = a.get("register"), a.get("value")
             if reg not in RGI100_DEFAULTS or reg == 220:

@@ -199,10 +199,26 @@ class Program:
 
 # ---- parser ----------------------------------------------------------------------------------
 
+# Programs nested deeper than this are syntax errors (line and column of the first token too deep), so parsing,
+# checking and running them never exhaust Python's stack. NESTING counts blocks, brackets, call arguments and
+# unary operators inside each other; TREE_DEPTH the depth of the parsed program (e.g. a chain of a + b + ...).
+MAX_NESTING = 32
+MAX_TREE_DEPTH = 100
+
+
 class Parser:
     def __init__(self, tokens: list[Token]) -> None:
         self.toks = tokens
         self.i = 0
+        self.nesting = 0
+
+    def enter(self) -> None:
+        self.nesting += 1
+        if self.nesting > MAX_NESTING:
+            raise self.error(f"nested deeper than {MAX_NESTING} levels (blocks, brackets, unary operators)")
+
+    def leave(self) -> None:
+        self.nesting -= 1
 
     @property
     def tok(self) -> Token:
@@ -252,11 +268,13 @@ class Parser:
 
     def block(self, enders: tuple[str, ...]) -> list[Node]:
         stmts: list[Node] = []
+        self.enter()
         self.skip_newlines()
         while not (self.tok.kind == "kw" and self.tok.value in enders):
             if self.tok.kind == "eof":
                 raise self.error(f"missing {enders[0]!r}: block not closed")
             stmts.append(self.statement())
+        self.leave()
         return stmts
 
     def statement(self, top_level: bool = False) -> Node:
@@ -363,11 +381,13 @@ class Parser:
 
     # precedence climbing: or/xor < and < not < comparison < + - < * / % < unary < postfix
     def expression(self) -> Node:
+        self.enter()
         left = self.and_expr()
         while self.tok.value in ("or", "xor") and self.tok.kind == "kw":
             t = self.tok
             self.i += 1
             left = Binary(t.line, t.col, t.value, left, self.and_expr())
+        self.leave()
         return left
 
     def and_expr(self) -> Node:
@@ -382,7 +402,10 @@ class Parser:
         if self.tok.value == "not" and self.tok.kind == "kw":
             t = self.tok
             self.i += 1
-            return Unary(t.line, t.col, "not", self.not_expr())
+            self.enter()
+            operand = self.not_expr()
+            self.leave()
+            return Unary(t.line, t.col, "not", operand)
         return self.comparison()
 
     def comparison(self) -> Node:
@@ -413,7 +436,10 @@ class Parser:
         if self.tok.kind == "op" and self.tok.value in ("-", "+"):
             t = self.tok
             self.i += 1
-            return Unary(t.line, t.col, t.value, self.unary())
+            self.enter()
+            operand = self.unary()
+            self.leave()
+            return Unary(t.line, t.col, t.value, operand)
         return self.postfix()
 
     def postfix(self) -> Node:
@@ -757,11 +783,38 @@ def walk(nodes: list[Node]):  # type: ignore[no-untyped-def]
                 yield from walk([v for v in value.values() if isinstance(v, Node)])
 
 
+def _children(node: Node) -> list[Node]:
+    """The nodes directly inside ``node`` (what walk descends into, one level)."""
+    out: list[Node] = []
+    for value in vars(node).values():
+        items = value.values() if isinstance(value, dict) else value if isinstance(value, list) else [value]
+        for item in items:
+            parts = item if isinstance(item, tuple) else (item,)
+            for part in parts:
+                if isinstance(part, Node):
+                    out.append(part)
+                elif isinstance(part, list):
+                    out.extend(x for x in part if isinstance(x, Node))
+    return out
+
+
+def _check_tree_depth(nodes: list[Node]) -> None:
+    """ScriptError at the first node deeper than MAX_TREE_DEPTH (iterative: any depth is measured safely)."""
+    stack = [(node, 1) for node in nodes]
+    while stack:
+        node, depth = stack.pop()
+        if depth > MAX_TREE_DEPTH:
+            raise ScriptError(f"program nested deeper than {MAX_TREE_DEPTH} levels (split long expressions)",
+                              node.line, node.col)
+        stack.extend((child, depth + 1) for child in _children(node))
+
+
 def compile_script(text: str) -> Program:
     """Parse and check a URScript program; raises ScriptError(line, column) on any problem."""
     if not text.strip():
         raise ScriptError("empty program", 1, 1)
     program = Parser(tokenize(text)).parse_program()
+    _check_tree_depth(list(program.functions.values()) + program.body)
     known = set(_builtin_names()) | set(program.functions)
     for node in walk(list(program.functions.values()) + program.body):
         if isinstance(node, FuncDef):

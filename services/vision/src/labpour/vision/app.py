@@ -152,7 +152,7 @@ def _form_model(model: type, fields: dict[str, str], n_images: int) -> Any:
     else:
         data["image_base64"] = ""
     try:
-        return model.model_validate(data)
+        return model.model_validate(data, strict=False)  # form fields are text: "500" is a number here
     except ValidationError as exc:
         first = exc.errors()[0]
         loc = ".".join(str(p) for p in first.get("loc", ()))

@@ -4,33 +4,40 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import Field
 
+from labpour.core.contracts.common import WireModel, WireRequest
 from labpour.core.contracts.planner import PlanPourResponse
 
 ExecutionStatus = Literal["queued", "running", "succeeded", "failed", "aborted"]
 
+# What the cell's devices accept (closed ranges). The twin refuses arguments outside them; the orchestrator
+# checks a workflow's parameters against them before a run is accepted.
+HEATER_CELSIUS_RANGE = (4.0, 45.0)
+HEATER_WAIT_S_RANGE = (0.0, 3600.0)
+TRYPSIN_DOSE_ML_RANGE = (1.0, 10.0)
 
-class ScriptJob(BaseModel):
+
+class ScriptJob(WireRequest):
     kind: Literal["urscript"] = "urscript"
     script: str = Field(description="URScript program text (a def … end program or single statements).")
 
 
-class PourJob(BaseModel):
+class PourJob(WireRequest):
     kind: Literal["pour"] = "pour"
     plan: PlanPourResponse
     source: str = Field(description="Name of the container object being poured from (in the gripper).")
     receiver: str = Field(description="Name of the container object receiving the liquid.")
 
 
-class PickPlaceJob(BaseModel):
+class PickPlaceJob(WireRequest):
     kind: Literal["pick_place"] = "pick_place"
     object: str = Field(description="Name of the object to move.")
     from_location: str
     to_location: str
 
 
-class EmptyJob(BaseModel):
+class EmptyJob(WireRequest):
     """Tip all liquid of ``source`` into ``receiver`` (remove spent media to the waste)."""
 
     kind: Literal["empty"] = "empty"
@@ -39,7 +46,7 @@ class EmptyJob(BaseModel):
     angle_deg: float = Field(135.0, gt=0, le=180, description="Tilt held while the container drains (deg).")
 
 
-class DeviceJob(BaseModel):
+class DeviceJob(WireRequest):
     kind: Literal["device"] = "device"
     device: str
     operation: str
@@ -49,23 +56,23 @@ class DeviceJob(BaseModel):
 Job = Annotated[ScriptJob | PourJob | PickPlaceJob | EmptyJob | DeviceJob, Field(discriminator="kind")]
 
 
-class ExecuteRequest(BaseModel):
+class ExecuteRequest(WireRequest):
     job: Job
 
 
-class ExecutionError(BaseModel):
+class ExecutionError(WireModel):
     message: str
     line: int | None = None
     column: int | None = None
 
 
-class TimelineEvent(BaseModel):
+class TimelineEvent(WireModel):
     t_sim_s: float = Field(description="Simulated robot time since the execution started (s).")
     event: str
     detail: dict[str, Any] = {}
 
 
-class Execution(BaseModel):
+class Execution(WireModel):
     id: str
     idempotency_key: str
     status: ExecutionStatus
@@ -83,7 +90,7 @@ class Execution(BaseModel):
     result: dict[str, Any] | None = Field(None, description="Outcome of a device operation (e.g. a microscope image).")
 
 
-class ObjectState(BaseModel):
+class ObjectState(WireModel):
     name: str
     container: str = Field(description="Catalogue container name (or the cell's own vessel, e.g. the waste jug).")
     location: str = Field(description="Named location, or 'gripper' while held.")
@@ -93,7 +100,7 @@ class ObjectState(BaseModel):
     confluence: float | None = Field(None, description="Twin's true cell confluence (0–1) for flasks with cells.")
 
 
-class RobotState(BaseModel):
+class RobotState(WireModel):
     joints: list[float]
     tcp_pose: list[float]
     robot_mode: str
@@ -104,7 +111,7 @@ class RobotState(BaseModel):
     speed_factor: str
 
 
-class CellState(BaseModel):
+class CellState(WireModel):
     robot: RobotState
     objects: dict[str, ObjectState]
     devices: dict[str, dict[str, Any]]

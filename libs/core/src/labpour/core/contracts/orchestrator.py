@@ -9,7 +9,10 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, HttpUrl
+from pydantic import ConfigDict, Field, HttpUrl
+
+from labpour.core.contracts.common import WireModel, WireRequest
+from labpour.core.contracts.gateway import HEATER_CELSIUS_RANGE, HEATER_WAIT_S_RANGE, TRYPSIN_DOSE_ML_RANGE
 
 RunStatus = Literal["waiting", "running", "finishedSuccessfully", "finishedWithError", "cancelled",
                     "waitingForOperator"]
@@ -17,23 +20,55 @@ TERMINAL_STATUSES: frozenset[str] = frozenset({"finishedSuccessfully", "finished
 StepStatus = Literal["pending", "running", "succeeded", "failed", "skipped"]
 
 
-class RunCreate(BaseModel):
+# Volumes a workflow pours into a flask: from the smallest dose the balance-weighed top-ups resolve to a bound
+# above any flask; the run's flask and bottles are checked for their own capacity when the run is created.
+MIN_DOSE_ML = 1.0
+MAX_DOSE_ML = 1000.0
+
+
+class WorkflowParameters(WireRequest):
+    """Base of a workflow's parameter schema: unknown names and non-numbers are refused, numbers are finite."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class AnalyzeGrowthParameters(WorkflowParameters):
+    pass
+
+
+class ChangeMediaParameters(WorkflowParameters):
+    wash_ml: float = Field(30.0, ge=MIN_DOSE_ML, le=MAX_DOSE_ML, description="Washing solution poured in (mL).")
+    media_ml: float = Field(60.0, ge=MIN_DOSE_ML, le=MAX_DOSE_ML, description="Fresh media poured in (mL).")
+    media_celsius: float = Field(37.0, ge=HEATER_CELSIUS_RANGE[0], le=HEATER_CELSIUS_RANGE[1],
+                                 description="Heater set point for the media bottle (°C; the heater's range).")
+    heat_wait_s: float = Field(60.0, ge=HEATER_WAIT_S_RANGE[0], le=HEATER_WAIT_S_RANGE[1],
+                               description="Time the bottle spends on the heater before it is poured (s).")
+
+
+class PassageParameters(ChangeMediaParameters):
+    trypsin_ml: float = Field(3.75, ge=TRYPSIN_DOSE_ML_RANGE[0], le=TRYPSIN_DOSE_ML_RANGE[1],
+                              description="Trypsin dosed by the bottle dispenser (mL; the dispenser's range).")
+
+
+class RunCreate(WireRequest):
     workflow: str = Field(description="Workflow id, see GET /workflows.", examples=["change-media"])
     flask: str | None = Field(None, description="Inventory name of the flask; default: the first flask in the "
                                                 "incubator the workflow can take.")
-    parameters: dict[str, Any] = Field(default_factory=dict, description="Overrides of the workflow's parameters.")
+    parameters: dict[str, Any] = Field(default_factory=dict, description="Overrides of the workflow's parameters, "
+                                       "checked against its parameter_schema (GET /workflows/{id}) and against the "
+                                       "run's flask and bottles before the run is accepted.")
     callback_url: HttpUrl | None = Field(None, description="http(s) URL that receives the signed completion webhook.")
 
     model_config = {"json_schema_extra": {"examples": [{"workflow": "change-media"}]}}
 
 
-class RunAccepted(BaseModel):
+class RunAccepted(WireModel):
     run_id: str
     status: RunStatus
     location: str = Field(description="Path of the run resource.")
 
 
-class StepResult(BaseModel):
+class StepResult(WireModel):
     index: int
     id: str = Field(description="Step id within the workflow, e.g. 'add-media-1.pour'.")
     module: str = Field(description="Workflow module the step belongs to, e.g. 'add-liquid'.")
@@ -53,7 +88,7 @@ class StepResult(BaseModel):
     error: str | None = None
 
 
-class Run(BaseModel):
+class Run(WireModel):
     run_id: str
     workflow: str
     flask: str
@@ -73,12 +108,12 @@ class Run(BaseModel):
     steps: list[StepResult] = Field(default_factory=list)
 
 
-class RunList(BaseModel):
+class RunList(WireModel):
     runs: list[Run]
     total: int
 
 
-class RunEvent(BaseModel):
+class RunEvent(WireModel):
     seq: int = Field(description="Event id, increasing per orchestrator; SSE 'id'.")
     run_id: str
     type: str = Field(description="run.queued, run.started, step.started, step.succeeded, step.retry, step.failed, "
@@ -87,11 +122,11 @@ class RunEvent(BaseModel):
     data: dict[str, Any] = Field(default_factory=dict)
 
 
-class OperatorAction(BaseModel):
+class OperatorAction(WireRequest):
     note: str | None = Field(None, max_length=2000, description="Free text kept in the run's event log.")
 
 
-class InventoryItem(BaseModel):
+class InventoryItem(WireModel):
     name: str = Field(description="Name of the object in the cell (the robot gateway's object name).")
     kind: Literal["flask", "bottle", "waste", "reservoir"]
     container: str = Field(description="Catalogue name of the container (labpour.core.containers).")
@@ -108,7 +143,7 @@ class InventoryItem(BaseModel):
     updated_at: str
 
 
-class InventoryCorrection(BaseModel):
+class InventoryCorrection(WireRequest):
     """Set what a person observed. Only the given fields change; every correction is journalled."""
 
     volume_ml: float | None = Field(None, ge=0)
@@ -120,7 +155,7 @@ class InventoryCorrection(BaseModel):
     note: str | None = Field(None, max_length=2000)
 
 
-class InventoryEntry(BaseModel):
+class InventoryEntry(WireRequest):
     """An object put into the cell by a person (or the record of one replaced)."""
 
     kind: Literal["flask", "bottle", "waste", "reservoir"]
@@ -134,11 +169,11 @@ class InventoryEntry(BaseModel):
     note: str | None = Field(None, max_length=2000)
 
 
-class Inventory(BaseModel):
+class Inventory(WireModel):
     items: list[InventoryItem]
 
 
-class InventoryChange(BaseModel):
+class InventoryChange(WireModel):
     seq: int
     at: str
     name: str
@@ -147,7 +182,7 @@ class InventoryChange(BaseModel):
     note: str | None = None
 
 
-class WorkflowStep(BaseModel):
+class WorkflowStep(WireModel):
     id: str
     module: str
     kind: str
@@ -157,21 +192,22 @@ class WorkflowStep(BaseModel):
     safe_point: bool = Field(False, description="A cancel request takes effect before this step (a module start).")
 
 
-class WorkflowInfo(BaseModel):
+class WorkflowInfo(WireModel):
     id: str
     name: str
     description: str
-    parameters: dict[str, Any]
+    parameters: dict[str, Any] = Field(description="The parameters' defaults.")
+    parameter_schema: dict[str, Any] = Field(description="JSON schema of the parameters: names, types, ranges.")
     flask_requirements: list[str]
     modules: list[str]
     steps: list[WorkflowStep]
 
 
-class WorkflowList(BaseModel):
+class WorkflowList(WireModel):
     workflows: list[WorkflowInfo]
 
 
-class WebhookPayload(BaseModel):
+class WebhookPayload(WireModel):
     """Body of the completion webhook. Header ``X-LabPour-Signature: sha256=<hex>`` is
     HMAC-SHA256 over ``<X-LabPour-Timestamp>.<body>`` with the orchestrator's webhook secret."""
 

@@ -8,12 +8,14 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field
+from pydantic import Field
 
-from labpour.core.contracts.common import Pose6, Vec3
+from labpour.core.contracts.common import Pose6, ReachablePose6, Vec3, WireModel, WireRequest
 
 DEFAULT_RECEIVER = "Cell_Flask_160mL"
 UR_CONTROLLER_RATE_HZ = 500.0  # UR e-Series controller: the rate trajectories are sampled and executed at
+MAX_VOLUME_ML = 10_000.0  # above any catalogue container; the planner checks the container's own capacity
+MAX_POUR_S = 3600.0  # a pour (rotate, hold, rotate back) is seconds long; an hour bounds any on the wire
 FloatArray = NDArray[np.float64]
 
 
@@ -68,36 +70,41 @@ class PourProfile:
         return np.concatenate([up, down]) if self.hold_s > 0 else np.concatenate([up, down[1:]])
 
 
-class PourWaypoint(BaseModel):
-    t_s: float = Field(description="Time from the start of the pour (s).")
-    angle_deg: float = Field(description="Pouring angle θ at this time (deg).")
+class PourWaypoint(WireRequest):
+    t_s: float = Field(ge=0, le=MAX_POUR_S, description="Time from the start of the pour (s).")
+    angle_deg: float = Field(ge=-180, le=180, description="Pouring angle θ at this time (deg).")
     tcp_pose: Pose6 = Field(description="Tool pose in the robot's base frame.")
 
 
-class PourTrajectory(BaseModel):
+class PourTrajectory(WireRequest):
     """Rotation about the liquid exit point: rotate at ω to θ_stop, hold, rotate back."""
 
     frame: Literal["base"] = "base"
     start_tcp_pose: Pose6
     exit_point: Vec3 = Field(description="Centre of rotation (liquid exit point) in the base frame (m).")
     rotation_axis: Vec3 = Field(description="Unit axis of the pouring rotation in the base frame.")
-    angular_speed_deg_s: float
-    stop_angle_deg: float
-    hold_s: float
-    duration_s: float
-    controller_rate_hz: float = UR_CONTROLLER_RATE_HZ
-    waypoints: list[PourWaypoint]
+    angular_speed_deg_s: float = Field(gt=0, le=180)
+    stop_angle_deg: float = Field(gt=0, le=180)
+    hold_s: float = Field(ge=0, le=MAX_POUR_S)
+    duration_s: float = Field(ge=0, le=MAX_POUR_S)
+    controller_rate_hz: float = Field(UR_CONTROLLER_RATE_HZ, gt=0, le=10_000)
+    waypoints: list[PourWaypoint] = Field(max_length=100_000)
 
 
-class PlanPourRequest(BaseModel):
+class PlanPourRequest(WireRequest):
     container: str = Field(description="Catalogue name of the container poured from.", examples=["Gibco_500mL"])
     receiver: str = Field(DEFAULT_RECEIVER, description="Catalogue name of the receiving container.")
-    start_volume_ml: float = Field(gt=0, description="Liquid in the pouring container before the pour (mL).")
-    target_volume_ml: float = Field(gt=0, description="Volume to deliver into the receiver (mL).")
-    max_spill_ml: float | None = Field(None, ge=0, description="Reject plans predicted to spill more than this.")
+    start_volume_ml: float = Field(gt=0, le=MAX_VOLUME_ML,
+                                   description="Liquid in the pouring container before the pour (mL); at most the "
+                                               "container's capacity.")
+    target_volume_ml: float = Field(gt=0, le=MAX_VOLUME_ML, description="Volume to deliver into the receiver (mL).")
+    max_spill_ml: float | None = Field(None, ge=0, le=MAX_VOLUME_ML,
+                                       description="Reject plans predicted to spill more than this.")
     method: Literal["surface", "lookup"] = Field("surface", description="Response surface (default) or table lookup.")
-    start_tcp_pose: Pose6 | None = Field(
-        None, description="Tool pose at the start of the pour; default: the cell's holder pose."
+    start_tcp_pose: ReachablePose6 | None = Field(
+        None, description="Tool pose at the start of the pour; default: the cell's holder pose. Checked as a pose: "
+                          "finite, the rotation vector's norm at most 2π, the position within the UR5e's reach with "
+                          "the gripper (1.0 m from the shoulder)."
     )
 
     model_config = {"json_schema_extra": {"examples": [
@@ -105,19 +112,19 @@ class PlanPourRequest(BaseModel):
     ]}}
 
 
-class PredictionInterval(BaseModel):
+class PredictionInterval(WireRequest):
     received_low_ml: float
     received_high_ml: float
     std_ml: float = Field(description="Spread of received volume among neighbouring simulations (mL).")
     neighbours: int = Field(description="Number of pool simulations the estimate rests on.")
 
 
-class CurvePoint(BaseModel):
+class CurvePoint(WireRequest):
     t_s: float = Field(description="Time from the start of the rotation (s).")
     received_ml: float
 
 
-class PlanPourResponse(BaseModel):
+class PlanPourResponse(WireRequest):
     container: str
     receiver: str
     method: Literal["surface", "lookup"]
@@ -144,12 +151,12 @@ class PlanPourResponse(BaseModel):
         None, description="start_volume_ml, stop_angle_deg and hold_s of the simulated pour the curve comes from.")
 
 
-class CoveredRange(BaseModel):
+class CoveredRange(WireModel):
     low: float
     high: float
 
 
-class PlannablePair(BaseModel):
+class PlannablePair(WireModel):
     receiver: str
     pours: int = Field(description="Simulated pours this pair's plans rest on.")
     start_volume_ml: CoveredRange = Field(description="Start volumes the pool covers; requests outside get 422.")
@@ -160,19 +167,19 @@ class PlannablePair(BaseModel):
         None, description="Received volumes the simulations produced; targets far above the high end get 422.")
 
 
-class ContainerEntry(BaseModel):
+class ContainerEntry(WireModel):
     name: str
     capacity_ml: float = Field(description="Largest usable liquid volume (catalogue).")
     plannable: bool = Field(description="Whether the pool holds enough pours from this container to plan.")
     receivers: list[PlannablePair] = []
 
 
-class ContainersResponse(BaseModel):
+class ContainersResponse(WireModel):
     default_receiver: str = DEFAULT_RECEIVER
     containers: list[ContainerEntry]
 
 
-class PoolPair(BaseModel):
+class PoolPair(WireModel):
     container: str
     receiver: str
     pours: int
@@ -183,7 +190,7 @@ class PoolPair(BaseModel):
     particle_volume_ml: float
 
 
-class PoolSummary(BaseModel):
+class PoolSummary(WireModel):
     pours: int
     pool_hash: str
     engine: str | None = None

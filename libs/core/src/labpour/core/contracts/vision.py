@@ -11,14 +11,16 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import Field
+
+from labpour.core.contracts.common import WireModel, WireRequest
 
 MAX_IMAGE_BYTES = 10 * 1024 * 1024
 MAX_IMAGE_PIXELS = 20_000_000
 MAX_BATCH_IMAGES = 4
 
 
-class CameraIntrinsics(BaseModel):
+class CameraIntrinsics(WireRequest):
     """Pinhole intrinsics of the image as sent (pixels). Omitted: the cell's D415 at the image's size."""
 
     fx: float = Field(gt=0, le=100_000)
@@ -27,7 +29,7 @@ class CameraIntrinsics(BaseModel):
     cy: float = Field(ge=0, le=100_000)
 
 
-class EstimateVolumeRequest(BaseModel):
+class EstimateVolumeRequest(WireRequest):
     """JSON form of the request. ``images_base64`` holds one or more PNG/JPEG images."""
 
     images_base64: list[str] = Field(min_length=1, max_length=MAX_BATCH_IMAGES,
@@ -41,7 +43,7 @@ class EstimateVolumeRequest(BaseModel):
     return_depth: bool = Field(False, description="Include the segmented depth maps as 16-bit PNG in mm (base64).")
 
 
-class VolumeTimings(BaseModel):
+class VolumeTimings(WireModel):
     decode_ms: float
     preprocess_ms: float
     sde_ms: float
@@ -49,7 +51,7 @@ class VolumeTimings(BaseModel):
     total_ms: float
 
 
-class ImageVolume(BaseModel):
+class ImageVolume(WireModel):
     index: int = Field(description="Position of the image in the request.")
     volume_ml: float
     interval_low_ml: float
@@ -64,7 +66,7 @@ class ImageVolume(BaseModel):
     timings: VolumeTimings
 
 
-class EstimateVolumeResponse(BaseModel):
+class EstimateVolumeResponse(WireModel):
     volume_ml: float = Field(description="Mean of the images' estimates (the paper averaged two views).")
     interval_low_ml: float
     interval_high_ml: float
@@ -81,13 +83,13 @@ class EstimateVolumeResponse(BaseModel):
     total_ms: float
 
 
-class AnalyzeCellsRequest(BaseModel):
+class AnalyzeCellsRequest(WireRequest):
     image_base64: str = Field(description="Base64-encoded PNG or JPEG microscope image.")
     cell_size_px: float = Field(46.0, gt=2, le=2000, description="Typical cell length in pixels at this magnification.")
     return_mask: bool = False
 
 
-class AnalyzeCellsResponse(BaseModel):
+class AnalyzeCellsResponse(WireModel):
     confluence_pct: float = Field(ge=0, le=100, description="Share of the image covered by cells.")
     cell_count: int = Field(ge=0, description="Estimated number of cells in the image.")
     mean_cell_area_px: float | None = None
