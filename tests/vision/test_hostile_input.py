@@ -1,0 +1,41 @@
+"""Hostile input to the vision service: non-finite numbers get 422 naming the field, and a bounded schemathesis run
+finds no server error, schema violation or undocumented status."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from labpour.core.testing import run_schemathesis, serve_app
+from labpour.vision.app import create_app
+from labpour.vision.settings import VisionSettings
+
+TOKEN = "vision-fuzz-token"
+
+
+@pytest.fixture(scope="module")
+def vision_url(tmp_path_factory) -> Iterator[str]:
+    settings = VisionSettings(state_dir=tmp_path_factory.mktemp("vision"), port=0, auth_tokens=[TOKEN],
+                              log_level="WARNING")
+    with serve_app(create_app(settings), timeout_s=120) as url:
+        yield url
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity"])
+def test_non_finite_numbers_are_422_naming_the_field(vision_url: str, literal: str) -> None:
+    import httpx
+
+    body = f'{{"images_base64": ["AAAA"], "vessel_volume_ml": {literal}}}'
+    response = httpx.post(f"{vision_url}/estimate-volume", content=body.encode(),
+                          headers={"Content-Type": "application/json", "Authorization": f"Bearer {TOKEN}"})
+    assert response.status_code == 422, response.text
+    assert response.json()["errors"][0]["field"] == "body.vessel_volume_ml"
+
+
+def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_status(vision_url: str,
+                                                                                    tmp_path: Path) -> None:
+    report = run_schemathesis(vision_url, token=TOKEN, max_examples=60, seed=19, report_path=tmp_path / "vision.json")
+    assert report["test_cases"]["generated"] >= 200
+    assert report["failures"] == [] and report["errors"] == [], report["output_tail"]
