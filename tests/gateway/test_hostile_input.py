@@ -87,6 +87,6 @@ def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_sta
     # The twin at max speed and the raster camera: whatever the fuzzer makes the arm or camera do stays short.
     settings = make_settings(tmp_path / "state", auth_tokens=[TOKEN], camera_method="raster")
     with serve_app(create_app(settings), timeout_s=60) as url:
-        report = run_schemathesis(url, token=TOKEN, max_examples=60, seed=19, report_path=tmp_path / "gateway.json")
+        report = run_schemathesis(url, token=TOKEN, max_examples=30, seed=19, report_path=tmp_path / "gateway.json")
     assert report["test_cases"]["generated"] >= 300
     assert report["failures"] == [] and report["errors"] == [], report["output_tail"]

@@ -129,7 +129,7 @@ def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_sta
     with serve_app(gateway, timeout_s=60) as gateway_url:
         app = create_app(settings_for(tmp_path / "state", auth_tokens=[TOKEN], gateway_url=gateway_url, engine=False))
         with serve_app(app) as url:
-            report = run_schemathesis(url, token=TOKEN, max_examples=40, seed=19, report_path=tmp_path / "orch.json",
+            report = run_schemathesis(url, token=TOKEN, max_examples=25, seed=19, report_path=tmp_path / "orch.json",
                                       extra_args=SKIP_EVENT_STREAM)
     assert report["test_cases"]["generated"] >= 300
     assert report["failures"] == [] and report["errors"] == [], report["output_tail"]

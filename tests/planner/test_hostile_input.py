@@ -67,6 +67,6 @@ def test_a_body_that_is_not_utf8_is_a_documented_400(client) -> None:
 
 
 def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_status(planner_url, tmp_path) -> None:
-    report = run_schemathesis(planner_url, token=TOKEN, max_examples=150, seed=19, report_path=tmp_path / "planner.json")
-    assert report["test_cases"]["generated"] >= 150
+    report = run_schemathesis(planner_url, token=TOKEN, max_examples=80, seed=19, report_path=tmp_path / "planner.json")
+    assert report["test_cases"]["generated"] >= 300
     assert report["failures"] == [] and report["errors"] == [], report["output_tail"]

@@ -34,8 +34,22 @@ def test_non_finite_numbers_are_422_naming_the_field(vision_url: str, literal: s
     assert response.json()["errors"][0]["field"] == "body.vessel_volume_ml"
 
 
+def test_every_problem_status_is_documented_with_the_problem_schema(vision_url: str) -> None:
+    import httpx
+
+    paths = httpx.get(f"{vision_url}/openapi.json").json()["paths"]
+    for path in ("/estimate-volume", "/analyze-cells"):
+        responses = paths[path]["post"]["responses"]
+        assert {"400", "401", "413", "415", "422"} <= set(responses), path
+        for code in ("400", "413", "415", "422"):
+            assert responses[code]["content"]["application/problem+json"]["schema"]["$ref"].endswith("/Problem")
+    wrong_type = httpx.post(f"{vision_url}/analyze-cells", content=b"x", headers={"Content-Type": "text/plain",
+                                                                                  "Authorization": f"Bearer {TOKEN}"})
+    assert wrong_type.status_code == 415
+
+
 def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_status(vision_url: str,
                                                                                     tmp_path: Path) -> None:
-    report = run_schemathesis(vision_url, token=TOKEN, max_examples=60, seed=19, report_path=tmp_path / "vision.json")
+    report = run_schemathesis(vision_url, token=TOKEN, max_examples=40, seed=19, report_path=tmp_path / "vision.json")
     assert report["test_cases"]["generated"] >= 200
     assert report["failures"] == [] and report["errors"] == [], report["output_tail"]

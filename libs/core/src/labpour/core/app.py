@@ -38,6 +38,7 @@ PROBLEM_DESCRIPTIONS: dict[int, str] = {
     404: "Not found: the body names the path or query parameter",
     409: "Conflict (e.g. Idempotency-Key reused with another body, or the resource's state forbids the action)",
     413: "Body too large",
+    415: "Unsupported media type (e.g. a body or an image of a type the route does not take)",
     422: "Validation error naming the field",
     503: "A service or store this one depends on is unavailable",
 }

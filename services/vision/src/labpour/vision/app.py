@@ -26,6 +26,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from labpour.core.app import create_app as create_service_app
+from labpour.core.app import problem_responses
 from labpour.core.contracts.vision import (
     MAX_BATCH_IMAGES,
     MAX_IMAGE_BYTES,
@@ -179,7 +180,7 @@ def build_router() -> APIRouter:
 
     @router.post("/estimate-volume", response_model=EstimateVolumeResponse, openapi_extra=estimate_doc,
                  summary="Liquid volume in a transparent vessel from one or more RGB images",
-                 responses={415: {"description": "Not an image / unsupported content type"}})
+                 responses=problem_responses(415))
     async def estimate_volume(request: Request) -> EstimateVolumeResponse:
         started = time.perf_counter()
         body, raw_images = await _read_request(request, EstimateVolumeRequest, ("images_base64",))
@@ -250,7 +251,7 @@ def build_router() -> APIRouter:
 
     @router.post("/analyze-cells", response_model=AnalyzeCellsResponse, openapi_extra=cells_doc,
                  summary="Confluence and cell count of a microscope image of a flask",
-                 responses={415: {"description": "Not an image / unsupported content type"}})
+                 responses=problem_responses(415))
     async def analyze_cells(request: Request) -> AnalyzeCellsResponse:
         started = time.perf_counter()
         body, raw_images = await _read_request(request, AnalyzeCellsRequest, ("image_base64",))

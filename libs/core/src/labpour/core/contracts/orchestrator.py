@@ -24,6 +24,8 @@ StepStatus = Literal["pending", "running", "succeeded", "failed", "skipped"]
 # above any flask; the run's flask and bottles are checked for their own capacity when the run is created.
 MIN_DOSE_ML = 1.0
 MAX_DOSE_ML = 1000.0
+# Volumes a person records: above any catalogue container (the record's container is checked for its capacity).
+MAX_RECORD_ML = 10_000.0
 
 
 class WorkflowParameters(WireRequest):
@@ -146,9 +148,10 @@ class InventoryItem(WireModel):
 class InventoryCorrection(WireRequest):
     """Set what a person observed. Only the given fields change; every correction is journalled."""
 
-    volume_ml: float | None = Field(None, ge=0)
-    volume_sd_ml: float | None = Field(None, ge=0, description="How well the corrected volume is known (mL); default: "
-                                                               "the orchestrator's entered_volume_sd_fraction of it.")
+    volume_ml: float | None = Field(None, ge=0, le=MAX_RECORD_ML)
+    volume_sd_ml: float | None = Field(None, ge=0, le=MAX_RECORD_ML,
+                                       description="How well the corrected volume is known (mL); default: "
+                                                   "the orchestrator's entered_volume_sd_fraction of it.")
     location: str | None = Field(None, min_length=1, max_length=100)
     contents: str | None = Field(None, min_length=1, max_length=40)
     capped: bool | None = None
@@ -162,9 +165,10 @@ class InventoryEntry(WireRequest):
     container: str = Field(description="Catalogue name of the container.", examples=["Cell_Flask_160mL"])
     location: str = Field(min_length=1, max_length=100)
     contents: str = Field(min_length=1, max_length=40, description="cells, media, wash, trypsin, waste, empty.")
-    volume_ml: float = Field(ge=0)
-    volume_sd_ml: float | None = Field(None, ge=0, description="How well the volume is known (mL); default: the "
-                                                               "orchestrator's entered_volume_sd_fraction of it.")
+    volume_ml: float = Field(ge=0, le=MAX_RECORD_ML)
+    volume_sd_ml: float | None = Field(None, ge=0, le=MAX_RECORD_ML,
+                                       description="How well the volume is known (mL); default: the "
+                                                   "orchestrator's entered_volume_sd_fraction of it.")
     capped: bool = True
     note: str | None = Field(None, max_length=2000)
 
