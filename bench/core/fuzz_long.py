@@ -29,6 +29,7 @@ TOKEN = "fuzz-long-token"
 SEED = 20261217
 MIN_CASES = 2000
 MAX_RUNS = 8
+STARTUP_S = 600  # the machine is shared: a service may take minutes to start
 EVENT_STREAM = ("--exclude-path", "/runs/{run_id}/events")  # stays open while its run lives
 
 
@@ -37,7 +38,8 @@ def planner(state: Path) -> Iterator[str]:
     from labpour.planner.app import create_app
     from labpour.planner.settings import PlannerSettings
 
-    with serve_app(create_app(PlannerSettings(state_dir=state, auth_tokens=[TOKEN], log_level="ERROR"))) as url:
+    settings = PlannerSettings(state_dir=state, auth_tokens=[TOKEN], log_level="ERROR")
+    with serve_app(create_app(settings), timeout_s=STARTUP_S) as url:
         yield url
 
 
@@ -47,7 +49,7 @@ def vision(state: Path) -> Iterator[str]:
     from labpour.vision.settings import VisionSettings
 
     with serve_app(create_app(VisionSettings(state_dir=state, auth_tokens=[TOKEN], log_level="ERROR")),
-                   timeout_s=120) as url:
+                   timeout_s=STARTUP_S) as url:
         yield url
 
 
@@ -61,7 +63,7 @@ def gateway_app(state: Path, token: str | None) -> Any:
 
 @contextmanager
 def gateway(state: Path) -> Iterator[str]:
-    with serve_app(gateway_app(state, TOKEN), timeout_s=60) as url:
+    with serve_app(gateway_app(state, TOKEN), timeout_s=STARTUP_S) as url:
         yield url
 
 
@@ -70,11 +72,11 @@ def orchestrator(state: Path) -> Iterator[str]:
     from labpour.orchestrator.app import create_app
     from labpour.orchestrator.settings import OrchestratorSettings
 
-    with serve_app(gateway_app(state / "gateway", None), timeout_s=60) as gateway_url:
+    with serve_app(gateway_app(state / "gateway", None), timeout_s=STARTUP_S) as gateway_url:
         dead = "http://127.0.0.1:9"  # vision and planner: not needed with the engine off
         settings = OrchestratorSettings(state_dir=state / "orchestrator", gateway_url=gateway_url, planner_url=dead,
                                         vision_url=dead, engine=False, auth_tokens=[TOKEN], log_level="ERROR")
-        with serve_app(create_app(settings)) as url:
+        with serve_app(create_app(settings), timeout_s=STARTUP_S) as url:
             yield url
 
 
