@@ -83,10 +83,11 @@ def test_a_pour_plan_with_non_finite_numbers_is_422(client) -> None:
     assert response.json()["errors"][0]["field"].endswith("hold_s")
 
 
+@pytest.mark.timeout(900)  # a shared, loaded machine runs the fuzzer several times slower
 def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_status(tmp_path: Path) -> None:
     # The twin at max speed and the raster camera: whatever the fuzzer makes the arm or camera do stays short.
     settings = make_settings(tmp_path / "state", auth_tokens=[TOKEN], camera_method="raster")
-    with serve_app(create_app(settings), timeout_s=60) as url:
+    with serve_app(create_app(settings), timeout_s=300) as url:
         report = run_schemathesis(url, token=TOKEN, max_examples=30, seed=19, report_path=tmp_path / "gateway.json")
-    assert report["test_cases"]["generated"] >= 300
+    assert report["test_cases"]["generated"] >= 300, report["output_tail"]
     assert report["failures"] == [] and report["errors"] == [], report["output_tail"]

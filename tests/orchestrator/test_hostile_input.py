@@ -121,15 +121,16 @@ def test_every_status_a_route_answers_is_documented_with_the_problem_schema(clie
     assert garbled.status_code == 400
 
 
+@pytest.mark.timeout(900)  # a shared, loaded machine runs the fuzzer several times slower
 def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_status(tmp_path: Path) -> None:
     # A live gateway (the twin at max speed) answers the inventory routes; the step engine is off, so no run the
     # fuzzer starts moves the arm: the runs stay queued, and cancel, resume and abort act on their records.
     gateway = create_gateway_app(GatewaySettings(state_dir=tmp_path / "gateway", speed_factor="max",
                                                  serve_ur_sockets=False, log_level="WARNING"))
-    with serve_app(gateway, timeout_s=60) as gateway_url:
+    with serve_app(gateway, timeout_s=300) as gateway_url:
         app = create_app(settings_for(tmp_path / "state", auth_tokens=[TOKEN], gateway_url=gateway_url, engine=False))
-        with serve_app(app) as url:
+        with serve_app(app, timeout_s=300) as url:
             report = run_schemathesis(url, token=TOKEN, max_examples=25, seed=19, report_path=tmp_path / "orch.json",
                                       extra_args=SKIP_EVENT_STREAM)
-    assert report["test_cases"]["generated"] >= 300
+    assert report["test_cases"]["generated"] >= 300, report["output_tail"]
     assert report["failures"] == [] and report["errors"] == [], report["output_tail"]

@@ -19,7 +19,7 @@ TOKEN = "vision-fuzz-token"
 def vision_url(tmp_path_factory) -> Iterator[str]:
     settings = VisionSettings(state_dir=tmp_path_factory.mktemp("vision"), port=0, auth_tokens=[TOKEN],
                               log_level="WARNING")
-    with serve_app(create_app(settings), timeout_s=120) as url:
+    with serve_app(create_app(settings), timeout_s=300) as url:
         yield url
 
 
@@ -48,8 +48,9 @@ def test_every_problem_status_is_documented_with_the_problem_schema(vision_url: 
     assert wrong_type.status_code == 415
 
 
+@pytest.mark.timeout(900)  # a shared, loaded machine runs the fuzzer several times slower
 def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_status(vision_url: str,
                                                                                     tmp_path: Path) -> None:
     report = run_schemathesis(vision_url, token=TOKEN, max_examples=40, seed=19, report_path=tmp_path / "vision.json")
-    assert report["test_cases"]["generated"] >= 200
+    assert report["test_cases"]["generated"] >= 200, report["output_tail"]
     assert report["failures"] == [] and report["errors"] == [], report["output_tail"]

@@ -13,6 +13,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import httpx
 import uvicorn
 from fastapi import FastAPI
 
@@ -59,6 +60,8 @@ def run_schemathesis(base_url: str, *, token: str | None, max_examples: int, see
                "--request-timeout", "60", "--report", "json", "--report-json-path", str(report_path), *extra_args]
     if token:
         command += ["--header", f"Authorization: Bearer {token}"]
+    # The first /openapi.json builds the schema (seconds on a loaded machine; the CLI waits 10 s): build it here.
+    httpx.get(f"{base_url}/openapi.json", timeout=300.0).raise_for_status()
     completed = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s, cwd=report_path.parent,
                                check=False)
     if not report_path.exists():
