@@ -29,7 +29,7 @@ def test_non_finite_numbers_are_422_naming_the_field(vision_url: str, literal: s
 
     body = f'{{"images_base64": ["AAAA"], "vessel_volume_ml": {literal}}}'
     response = httpx.post(f"{vision_url}/estimate-volume", content=body.encode(),
-                          headers={"Content-Type": "application/json", "Authorization": f"Bearer {TOKEN}"})
+                          headers={"Content-Type": "application/json", "Authorization": f"Bearer {TOKEN}"}, timeout=120)
     assert response.status_code == 422, response.text
     assert response.json()["errors"][0]["field"] == "body.vessel_volume_ml"
 
@@ -37,14 +37,14 @@ def test_non_finite_numbers_are_422_naming_the_field(vision_url: str, literal: s
 def test_every_problem_status_is_documented_with_the_problem_schema(vision_url: str) -> None:
     import httpx
 
-    paths = httpx.get(f"{vision_url}/openapi.json").json()["paths"]
+    paths = httpx.get(f"{vision_url}/openapi.json", timeout=120).json()["paths"]
     for path in ("/estimate-volume", "/analyze-cells"):
         responses = paths[path]["post"]["responses"]
         assert {"400", "401", "413", "415", "422"} <= set(responses), path
         for code in ("400", "413", "415", "422"):
             assert responses[code]["content"]["application/problem+json"]["schema"]["$ref"].endswith("/Problem")
-    wrong_type = httpx.post(f"{vision_url}/analyze-cells", content=b"x", headers={"Content-Type": "text/plain",
-                                                                                  "Authorization": f"Bearer {TOKEN}"})
+    wrong_type = httpx.post(f"{vision_url}/analyze-cells", content=b"x", timeout=120,
+                            headers={"Content-Type": "text/plain", "Authorization": f"Bearer {TOKEN}"})
     assert wrong_type.status_code == 415
 
 
