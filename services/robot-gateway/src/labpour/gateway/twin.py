@@ -284,8 +284,9 @@ class Twin:
             if reg not in RGI100_DEFAULTS or reg == 220:
                 raise CellError(f"register must be one of {sorted(set(RGI100_DEFAULTS) - {220})}",
                                 "body.job.args.register", 422)
-            if isinstance(val, bool) or not isinstance(val, int) or not 0 <= val <= 0xFFFF:
-                raise CellError("value must be an integer register value, 0–65535", "body.job.args.value", 422)
+            if isinstance(val, bool) or not isinstance(val, int) or not -(2**31) <= val < 2**31:
+                raise CellError("value must be a 32-bit signed integer (e.g. a rotation of -720°)",
+                                "body.job.args.value", 422)
             if reg == 259 and not 1 <= val <= 1000:
                 raise CellError("grip position is 1 (closed) … 1000 (open)", "body.job.args.value", 422)
 
