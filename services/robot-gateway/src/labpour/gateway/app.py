@@ -16,11 +16,13 @@ import numpy as np
 from fastapi import APIRouter, FastAPI, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from labpour.core.app import create_app as create_service_app
 from labpour.core.conditional import IF_NONE_MATCH, NOT_MODIFIED_RESPONSE, conditional_json, etag_of
+from labpour.core.app import problem_responses
 from labpour.core.containers import get_container
+from labpour.core.contracts.common import WireRequest
 from labpour.core.contracts.gateway import (
     DeviceJob,
     EmptyJob,
@@ -246,7 +248,7 @@ async def execute(body: ExecuteRequest, request: Request,
 # The two reads below are plain functions: FastAPI runs them in its threadpool, so the event loop
 # never waits on the execution store's SQLite.
 @router.get("/executions/{execution_id}", response_model=Execution, summary="One execution",
-            responses=NOT_MODIFIED_RESPONSE)
+            responses={**NOT_MODIFIED_RESPONSE, **problem_responses(404)})
 def get_execution(execution_id: str, request: Request,
                   if_none_match: str | None = Header(None, alias=IF_NONE_MATCH)) -> Response:
     """Carries an ``ETag``; sent back as ``If-None-Match`` it gets 304 while the execution is unchanged."""
@@ -258,7 +260,8 @@ def get_execution(execution_id: str, request: Request,
     return conditional_json(body, etag_of(body), if_none_match)
 
 
-@router.get("/executions", summary="Execution by Idempotency-Key, or the latest executions")
+@router.get("/executions", summary="Execution by Idempotency-Key, or the latest executions",
+            response_model=Execution | list[Execution], responses=problem_responses(404))
 def list_executions(request: Request, idempotency_key: str | None = Query(None),
                     limit: int = Query(50, ge=1, le=1000)) -> Any:
     gw = _gateway(request)
@@ -291,7 +294,7 @@ async def unlock(request: Request) -> dict[str, Any]:
     return {"released": released, "safety_mode": gw.twin.robot.safety_mode}
 
 
-class ResetRequest(BaseModel):
+class ResetRequest(WireRequest):
     seed: int | None = Field(None, ge=0, le=2**31 - 1, description="New seed of the twin's per-pour variations "
                              "(default: keep the current one, so the same pours repeat after a reset).")
     liquid_ml: dict[str, float] = Field({}, description="Start volumes by object name instead of the cell file's "
