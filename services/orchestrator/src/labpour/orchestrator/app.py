@@ -13,9 +13,9 @@ from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Header, Query, Request
+from fastapi import Path as FastAPIPath
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware import Middleware
-from fastapi import Path as FastAPIPath
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from pydantic import ValidationError
 from sqlalchemy import func, select
@@ -457,7 +457,7 @@ async def run_events(run_id: str, request: Request,
         start = int(last_event_id) if last_event_id else 0
     except ValueError as exc:
         raise ProblemError(422, "Last-Event-ID must be an event id", field="header.Last-Event-ID") from exc
-    if not 0 <= after <= MAX_EVENT_ID:
+    if not 0 <= start <= MAX_EVENT_ID:
         raise ProblemError(422, f"Last-Event-ID must be an event id in [0, {MAX_EVENT_ID}]",
                            field="header.Last-Event-ID")
 

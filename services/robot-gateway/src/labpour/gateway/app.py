@@ -19,8 +19,8 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import Field
 
 from labpour.core.app import create_app as create_service_app
-from labpour.core.conditional import IF_NONE_MATCH, NOT_MODIFIED_RESPONSE, conditional_json, etag_of
 from labpour.core.app import problem_responses
+from labpour.core.conditional import IF_NONE_MATCH, NOT_MODIFIED_RESPONSE, conditional_json, etag_of
 from labpour.core.containers import get_container
 from labpour.core.contracts.common import WireRequest
 from labpour.core.contracts.gateway import (
