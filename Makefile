@@ -10,7 +10,7 @@ DISTS := libs/core libs/render services/pour-planner services/robot-gateway serv
 PIP_NOISE := { grep -v "^WARNING: Location 'file://" || true; }
 INSTALL_INPUTS := Makefile requirements-dev.txt $(wildcard libs/*/pyproject.toml) $(wildcard services/*/pyproject.toml)
 
-.PHONY: venv test test-all test-slow demo up down status bench lint clean vision-retrain planner-pool planner-report
+.PHONY: venv test test-all test-slow demo up down status bench lint clean vision-retrain vision-data vision-level planner-pool planner-report
 
 venv: $(STAMP)
 
@@ -55,6 +55,14 @@ lint: venv
 # Render the synthetic dataset, train SDE and LVE, evaluate, export ONNX into the vision package (docs/vision.md).
 vision-retrain: venv
 	nice -n 10 $(PY) -m labpour.vision.retrain --count 5451 --sde-minutes 120 --lve-minutes 30
+
+# The level reader's renders (about 40 min on two free cores; resumable), then its training and export (minutes).
+vision-data: venv
+	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level --count 600 --workers 2
+
+vision-level: vision-data
+	nice -n 10 $(PY) -m labpour.vision.level.train --data var/vision/level --out var/vision/runs/level \
+		--export services/vision/src/labpour/vision/models
 
 # Extend the SPlisHSPlasH pour pool and export it into the planner package (docs/planner.md).
 planner-pool: venv

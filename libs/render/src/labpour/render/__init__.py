@@ -4,13 +4,16 @@ gateway's camera serves them, so both see the same world.
 Public API
 ----------
 ``render_container_view(container, volume_ml, *, seed, distance_m=None, width=640, height=480,
-spp=8, method="pbr", liquid_color=None, elevation_deg=None, azimuth_deg=None) -> RenderResult``
+spp=8, method="pbr", liquid_color=None, elevation_deg=None, azimuth_deg=None, look_at=None, focal_px=None) -> RenderResult``
     One RGB view of a catalogue container (a name or a ``labpour.core.containers.Container``)
     holding ``volume_ml`` of liquid, seen from above by a RealSense-D415-like colour camera at
     ``distance_m`` (0.05–0.6 m, log-uniform from the seed when ``None``) from the opening. Everything
     not given (background, lighting, pose, liquid colour, glass or plastic look) is drawn from
     ``seed``, so one seed always gives the same image. ``method="pbr"`` path-traces with Mitsuba 3
     (``scalar_rgb``; dielectric glass/plastic and liquid, so refraction is physical);
+    ``look_at`` (a point in the container's frame) aims the camera there instead of near the opening;
+    ``focal_px`` replaces the D415's focal length at this size (a crop of a larger sensor: the same
+    pixels per millimetre as the full image, fewer pixels to render).
     ``method="raster"`` is the cheap non-refractive compositor (first-hit shading of the same
     geometry) kept for comparison and previews.
 
@@ -20,7 +23,9 @@ spp=8, method="pbr", liquid_color=None, elevation_deg=None, azimuth_deg=None) ->
     an active stereo camera), ``masks`` (dict ``vessel``/``liquid``/``opening`` → H×W bool),
     ``depths`` (dict ``vessel``/``liquid``/``opening`` → H×W float32 metres of that surface alone,
     0 outside its mask), ``intrinsics`` (fx, fy, cx, cy at the rendered size), ``camera_to_world``
-    (4×4), and ``meta`` (volume, container, material, liquid colour, seed, spp, seconds).
+    (4×4, Mitsuba's axes), ``container_to_world`` (4×4), ``camera_pose`` (a ``CameraPose``: the camera
+    in the container's catalogue frame, OpenCV axes; ``CameraPose.project`` maps container points to
+    pixels), and ``meta`` (volume, container, material, liquid colour, seed, spp, seconds).
     All depths are z-depths along the optical axis, like the D415's.
 
 ``render_microscope_image(confluence, *, seed, size=(480, 640)) -> MicroscopeImage``
@@ -35,11 +40,12 @@ spp=8, method="pbr", liquid_color=None, elevation_deg=None, azimuth_deg=None) ->
 
 from __future__ import annotations
 
-from labpour.render.camera import D415_INTRINSICS_640x480, Intrinsics
+from labpour.render.camera import CameraPose, D415_INTRINSICS_640x480, Intrinsics
 from labpour.render.microscope import MicroscopeImage, render_microscope_image
 from labpour.render.scene import LIQUID_COLORS, RenderResult, render_container_view
 
 __all__ = [
+    "CameraPose",
     "D415_INTRINSICS_640x480",
     "Intrinsics",
     "LIQUID_COLORS",

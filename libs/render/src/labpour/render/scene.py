@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from labpour.render.camera import D415_INTRINSICS_640x480, Intrinsics
+from labpour.render.camera import CameraPose, D415_INTRINSICS_640x480, Intrinsics
 
 # Colours of cell-culture media as a transmittance tint per unit path (RGB).
 LIQUID_COLORS: dict[str, tuple[float, float, float]] = {
@@ -21,6 +21,8 @@ LIQUID_COLORS: dict[str, tuple[float, float, float]] = {
     "pale_yellow": (0.97, 0.90, 0.55),
 }
 DISTANCE_RANGE_M = (0.05, 0.6)
+# Mitsuba starts camera rays on the near plane, so a depth AOV measures from there; _depth_of adds it back.
+NEAR_CLIP_M = 0.005
 MASK_NAMES = ("vessel", "liquid", "opening")
 METHODS = ("pbr", "raster")
 
@@ -39,6 +41,12 @@ class RenderResult:
     intrinsics: Intrinsics
     camera_to_world: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
+    container_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @property
+    def camera_pose(self) -> CameraPose:
+        """The camera in the container's (catalogue) frame, in OpenCV's axis convention."""
+        return CameraPose.from_mitsuba(self.camera_to_world, self.container_to_world)
 
 
 def _mi() -> Any:
@@ -207,7 +215,7 @@ def _sensor(mi: Any, camera_to_world: np.ndarray, intrinsics: Intrinsics, spp: i
         "type": "perspective",
         "fov": intrinsics.horizontal_fov_deg,
         "fov_axis": "x",
-        "near_clip": 0.005,
+        "near_clip": NEAR_CLIP_M,
         "far_clip": 20.0,
         "to_world": mi.ScalarTransform4f(camera_to_world.tolist()),
         "film": {"type": "hdrfilm", "width": intrinsics.width, "height": intrinsics.height,
@@ -221,7 +229,7 @@ def _depth_of(mi: Any, sensor: dict[str, Any], shapes: dict[str, Any], norms: np
     scene = mi.load_dict({"type": "scene", "integrator": {"type": "aov", "aovs": "dd.y:depth"},
                           "sensor": sensor, **shapes})
     ranges = np.array(mi.render(scene), dtype=np.float32)[..., 0]
-    return np.where(ranges > 0, ranges / norms, 0.0).astype(np.float32)
+    return np.where(ranges > 0, ranges / norms + NEAR_CLIP_M, 0.0).astype(np.float32)
 
 
 def render_container_view(
@@ -237,6 +245,8 @@ def render_container_view(
     liquid_color: str | None = None,
     elevation_deg: float | None = None,
     azimuth_deg: float | None = None,
+    look_at: tuple[float, float, float] | None = None,
+    focal_px: float | None = None,
 ) -> RenderResult:
     """Render one view; see the package docstring for the meaning of every argument."""
     if method not in METHODS:
@@ -283,6 +293,8 @@ def render_container_view(
         blend = rng.uniform(0.0, 0.6)
         target = world(opening_centre * (1 - blend) + liquid_centre * blend)
         target += rng.normal(0.0, 0.05 * height_m, 3) * np.array([1.0, 1.0, 0.5])
+        if look_at is not None:  # a mounted camera aims where it was pointed (the draws above keep the seed's stream)
+            target = world(np.asarray(look_at, dtype=np.float64))
         direction = np.array([math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth),
                               math.sin(elevation)])
         # The distance is from the opening, so the camera is always outside and above the mouth.
@@ -293,7 +305,8 @@ def render_container_view(
             [[math.cos(roll), -math.sin(roll), 0], [math.sin(roll), math.cos(roll), 0], [0, 0, 1]])
 
         intrinsics = D415_INTRINSICS_640x480.scaled(width, height)
-        intrinsics = Intrinsics(intrinsics.fx, intrinsics.fx, width / 2.0, height / 2.0, width, height)
+        focal = float(focal_px) if focal_px is not None else intrinsics.fx
+        intrinsics = Intrinsics(focal, focal, width / 2.0, height / 2.0, width, height)
         norms = intrinsics.ray_norms()
         shape_to_world = mi.ScalarTransform4f(to_world.tolist())
         table_texture = _background_texture(rng)
@@ -355,9 +368,10 @@ def render_container_view(
 
     return RenderResult(
         rgb=rgb, depth=sensor_depth, masks=masks, depths=depths, intrinsics=intrinsics,
-        camera_to_world=camera_to_world,
+        camera_to_world=camera_to_world, container_to_world=to_world,
         meta={"container": name, "volume_ml": volume_ml, "material": material, "liquid_color": colour_name,
-              "distance_m": distance, "elevation_deg": math.degrees(elevation), "seed": seed, "spp": spp,
+              "distance_m": distance, "elevation_deg": math.degrees(elevation),
+              "azimuth_deg": math.degrees(azimuth), "seed": seed, "spp": spp,
               "method": method, "width": width, "height": height,
               "seconds": time.perf_counter() - started},
     )

@@ -39,7 +39,7 @@ from labpour.core.idempotency import IDEMPOTENCY_HEADER
 from labpour.core.problems import ProblemError
 from labpour.orchestrator import __version__
 from labpour.orchestrator import inventory as inv
-from labpour.orchestrator.belief import entered_sd_ml
+from labpour.orchestrator.belief import entered_sd_ml, unknown_fill
 from labpour.orchestrator.engine import Engine
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.steps import StepHandlers
@@ -423,7 +423,7 @@ def put_inventory(name: str, body: InventoryEntry, request: Request) -> Inventor
         capacity = inv.capacity_ml(body.container)
     except LookupError as exc:
         raise ProblemError(422, f"Unknown container {body.container!r}", field="body.container") from exc
-    if body.volume_ml > capacity:
+    if body.volume_ml is not None and body.volume_ml > capacity:
         raise ProblemError(422, f"{body.volume_ml} mL exceeds the capacity of {body.container} ({capacity:g} mL)",
                            field="body.volume_ml")
     with store.write() as session:
@@ -433,7 +433,10 @@ def put_inventory(name: str, body: InventoryEntry, request: Request) -> Inventor
             if active is not None and active.status not in TERMINAL_STATUSES:
                 raise ProblemError(409, f"{name} is in use by run {row.reserved_by}", field="path.name")
         fields = body.model_dump(exclude={"note"})
-        if fields["volume_sd_ml"] is None:
+        if body.volume_ml is None:  # the camera's first estimate will set it (see belief.unknown_fill)
+            unknown = unknown_fill(capacity)
+            fields["volume_ml"], fields["volume_sd_ml"] = unknown.volume_ml, unknown.sd_ml
+        elif fields["volume_sd_ml"] is None:
             fields["volume_sd_ml"] = _entered_sd_ml(body.volume_ml, request)
         if row is None:
             row = InventoryRow(name=name, capacity_ml=capacity, updated_at=utcnow(), **fields)

@@ -33,6 +33,11 @@ def entered_sd_ml(volume_ml: float, fraction: float) -> float:
     return abs(volume_ml) * fraction
 
 
+def unknown_fill(capacity_ml: float) -> Belief:
+    """A container whose fill nobody entered: any volume from empty to its capacity, equally likely."""
+    return Belief(capacity_ml / 2.0, capacity_ml / math.sqrt(12.0))
+
+
 def sd_of_interval(low_ml: float, high_ml: float, confidence: float) -> float:
     """Standard deviation of a normal distribution whose central ``confidence`` interval is [low, high]."""
     z = NormalDist().inv_cdf(0.5 + confidence / 2.0)

@@ -392,6 +392,7 @@ class StepHandlers:
         images: list[str] = []
         estimate = None
         intrinsics: dict[str, float] | None = None
+        poses: list[list[list[float]]] = []
         twin_truth: float | None = None
         viewed = 0
         for view in (1, 2):
@@ -403,18 +404,24 @@ class StepHandlers:
             images.append(self._save_image(run.id, f"{idx:03d}-camera-{view}.png", shot.png))
             viewed += 1
             intrinsics = shot.intrinsics or intrinsics
+            if shot.camera_pose is not None:
+                poses.append(shot.camera_pose)
             # Recorded for the report only (estimate vs truth); never used to decide anything.
             twin_truth = shot.true_volume_ml
             try:
                 # One estimate over all views (the service averages them), with the masks for the report.
+                # With the camera's pose for every view the level is read with the vessel's geometry (method geometry).
                 estimate = await self.vision.send(vision_api.estimate_volume(EstimateVolumeRequest(
                     images_base64=[vision_api.encode_image(p) for p in pngs], vessel=container, return_masks=True,
-                    intrinsics=CameraIntrinsics(**intrinsics) if intrinsics else None)))
+                    intrinsics=CameraIntrinsics(**intrinsics) if intrinsics else None,
+                    camera_poses=poses if len(poses) == len(pngs) else None)))
             except ServiceError as exc:
                 if exc.status == 422 and not isinstance(exc, ServiceUnavailable) and view == 1:
                     # No vessel found in this view: the second view is estimated on its own.
                     pngs.pop()
                     images.pop()
+                    if len(poses) > len(pngs):
+                        poses.pop()
                     continue
                 raise _service_error(exc, "vision /estimate-volume") from exc
             if self._confident(estimate):
@@ -450,10 +457,12 @@ class StepHandlers:
             "camera_weight": round(fused.camera_weight, 4) if fused else 1.0,
             "disagreement_sigma": round(fused.disagreement_sigma, 3) if fused else None,
             "confidence": estimate.vessel_confidence, "views_used": len(estimate.images),
-            "model_variant": estimate.model_variant, "views": views, "twin_true_volume_ml": twin_truth})
+            "model_variant": estimate.model_variant, "method": estimate.method,
+            "low_confidence": estimate.low_confidence, "views": views, "twin_true_volume_ml": twin_truth})
 
     def _confident(self, estimate: Any) -> bool:
-        return bool(estimate.vessel_found) and estimate.vessel_confidence >= self.settings.min_volume_confidence
+        return (bool(estimate.vessel_found) and estimate.vessel_confidence >= self.settings.min_volume_confidence
+                and not estimate.low_confidence)
 
     async def _do_plan(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
         a = self.resolve(run, step.args)

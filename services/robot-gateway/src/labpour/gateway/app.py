@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import logging
 import math
 import time
@@ -351,19 +352,23 @@ async def camera(request: Request, target: str | None = Query(None), depth: bool
         location = obj.location
         # The camera looks down on the opening from its mount; the distance is the real one.
         opening = twin.cell.object_pose(obj).act(np.array(obj.container.opening.centre))
-    cam_height = float(twin.cell.data["camera"]["height_above_opening_m"])
-    distance = min(max(cam_height, 0.05), 0.6)
+    mount = twin.cell.data["camera"]
+    distance = min(max(float(mount["distance_m"]), 0.05), 0.6)
+    elevation = float(mount["elevation_deg"])
     seed = (gw.settings.seed * 7919 + sum(map(ord, name)) * 131 + int(round(volume * 10))) % (2**31)
     from labpour.render import render_container_view
 
-    # A second view (the paper averaged two) sees the container from another side, as if the robot had turned it.
-    azimuth = None if view == 1 else (seed % 360) + 90.0 * (view - 1)
+    # The camera is fixed on its post, aimed at the middle of the container in front of it; the container stands
+    # at whatever turn it was put down with.
+    # A second view (the paper averaged two) sees it from another side, as if the robot had turned it.
+    azimuth = float(mount["azimuth_deg"]) + 90.0 * (view - 1)
     cache_key = (container, round(volume, 3), seed, distance, view)
     result = gw.camera_cache.get(cache_key)
     if result is None:  # the same scene renders the same image: keep the last few (renders take seconds)
         result = await run_in_threadpool(render_container_view, container, volume, seed=seed, distance_m=distance,
                                           method=gw.settings.camera_method, spp=gw.settings.camera_spp,
-                                          azimuth_deg=azimuth)
+                                          elevation_deg=elevation, azimuth_deg=azimuth,
+                                          look_at=(0.0, 0.0, 0.5 * obj.container.rim_height_m))
         gw.camera_cache[cache_key] = result
         while len(gw.camera_cache) > 16:
             gw.camera_cache.pop(next(iter(gw.camera_cache)))
@@ -378,6 +383,7 @@ async def camera(request: Request, target: str | None = Query(None), depth: bool
     intr = result.intrinsics
     headers = {"X-Target": name, "X-Container": container, "X-Location": location, "X-View": str(view),
                "X-True-Volume-ml": f"{volume:.3f}", "X-Camera-Distance-m": f"{distance:.3f}",
+               "X-Camera-Pose": json.dumps([[round(v, 7) for v in row] for row in result.camera_pose.to_list()]),
                "X-Opening-Position": ",".join(f"{v:.4f}" for v in opening),
                "X-Intrinsics": ",".join(f"{getattr(intr, k):.4f}" for k in ("fx", "fy", "cx", "cy"))
                if not math.isnan(getattr(intr, "fx", float("nan"))) else ""}

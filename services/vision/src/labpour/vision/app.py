@@ -143,6 +143,11 @@ def _form_model(model: type, fields: dict[str, str], n_images: int) -> Any:
     for key, value in fields.items():
         if key in {"fx", "fy", "cx", "cy"}:
             data.setdefault("intrinsics", {})[key] = value
+        elif key in {"camera_pose", "camera_poses"}:
+            try:
+                data[key] = json.loads(value)
+            except json.JSONDecodeError as exc:
+                raise ProblemError(422, f"{key} must be JSON (a 4×4 array of numbers): {exc}", field=f"body.{key}") from exc
         elif key in {"return_masks", "return_depth", "return_mask"}:
             data[key] = value.strip().lower() in {"1", "true", "yes", "on"}
         elif value.strip() != "":
@@ -175,6 +180,8 @@ def build_router() -> APIRouter:
             "image": {"type": "array", "items": {"type": "string", "format": "binary"}},
             "vessel": {"type": "string"}, "vessel_volume_ml": {"type": "number"},
             "fx": {"type": "number"}, "fy": {"type": "number"}, "cx": {"type": "number"}, "cy": {"type": "number"},
+            "camera_pose": {"type": "string", "description": "JSON 4×4 camera-to-vessel transform (see the JSON form)"},
+            "camera_poses": {"type": "string", "description": "JSON list of 4×4 transforms, one per image"},
             "return_masks": {"type": "boolean"}, "return_depth": {"type": "boolean"}}}}}, "required": True}}
 
     @router.post("/estimate-volume", response_model=EstimateVolumeResponse, openapi_extra=estimate_doc,
@@ -205,6 +212,8 @@ def build_router() -> APIRouter:
         if intrinsics is not None:
             _check_intrinsics(intrinsics, images)
         intr = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy) if intrinsics else None
+        if body.camera_pose is not None or body.camera_poses is not None:
+            return await _estimate_geometry(request, body, images, intr, started)
         keep = body.return_masks or body.return_depth
         async with request.app.state.inference_lock:
             estimates = [await run_in_threadpool(estimator.estimate, rgb, vessel_volume_ml=vessel_volume,
@@ -238,7 +247,7 @@ def build_router() -> APIRouter:
             interval_low_ml=float(np.mean([r.interval_low_ml for r in results])),
             interval_high_ml=float(np.mean([r.interval_high_ml for r in results])),
             vessel_found=True, vessel_confidence=float(min(r.vessel_confidence for r in results)),
-            model_variant=estimates[0].variant, vessel=body.vessel, vessel_volume_ml=vessel_volume,
+            method="sde_lve", model_variant=estimates[0].variant, vessel=body.vessel, vessel_volume_ml=vessel_volume,
             model_version=estimator.version, backend="onnxruntime" if estimator.backend == "onnx" else "torch",
             images=results, total_ms=(time.perf_counter() - started) * 1000)
 
@@ -267,6 +276,80 @@ def build_router() -> APIRouter:
     return router
 
 
+def _no_vessel(index: int, seg: Any) -> ProblemError:
+    return ProblemError(
+        422, f"no vessel found in image {index} (confidence {seg.confidence:.2f}, {seg.fraction * 100:.2f} % of the pixels)",
+        field=f"body.image[{index}]", title="No Vessel Found", type="urn:labpour:problem:no-vessel", vessel_found=False,
+        vessel_confidence=seg.confidence, images=[{"index": index, "vessel_confidence": seg.confidence,
+                                                    "vessel_pixel_fraction": seg.fraction}])
+
+
+async def _estimate_geometry(request: Request, body: EstimateVolumeRequest, images: list[tuple[np.ndarray, float]],
+                             intr: tuple[float, float, float, float] | None, started: float) -> EstimateVolumeResponse:
+    """Method geometry: the named vessel's level read from each image with its camera pose (labpour.vision.level)."""
+    from labpour.render.camera import CameraPose, D415_INTRINSICS_640x480, Intrinsics
+    from labpour.vision.level.estimator import ViewProblem
+
+    if body.camera_pose is not None and body.camera_poses is not None:
+        raise ProblemError(422, "give camera_pose (one for all images) or camera_poses (one per image), not both",
+                           field="body.camera_poses")
+    if body.vessel is None:
+        raise ProblemError(422, "vessel is required with a camera pose: the level is read with the vessel's catalogue "
+                                "geometry", field="body.vessel")
+    poses = body.camera_poses or [body.camera_pose] * len(images)
+    if len(poses) != len(images):
+        raise ProblemError(422, f"{len(poses)} camera poses for {len(images)} images", field="body.camera_poses")
+    level = request.app.state.level_estimator
+    estimator = request.app.state.estimator
+    if level is None or estimator is None:
+        raise ProblemError(503, f"level reader not loaded: {request.app.state.level_error}")
+    container = _known_vessels()[body.vessel]
+    field_name = "body.camera_pose" if body.camera_pose is not None else "body.camera_poses"
+    results = []
+    async with request.app.state.inference_lock:
+        for i, ((rgb, decode_ms), matrix) in enumerate(zip(images, poses, strict=True)):
+            height, width = rgb.shape[:2]
+            if intr is None:
+                default = D415_INTRINSICS_640x480.scaled(width, height)
+                intrinsics = Intrinsics(default.fx, default.fx, width / 2.0, height / 2.0, width, height)
+            else:
+                intrinsics = Intrinsics(*intr, width, height)
+            seg = await run_in_threadpool(estimator.segment, rgb, intr)
+            if not seg.found:
+                raise _no_vessel(i, seg)
+            try:
+                est = await run_in_threadpool(level.estimate, rgb, container, CameraPose(np.asarray(matrix)), intrinsics,
+                                              seg.masks[0], seg.view_intrinsics)
+            except ViewProblem as problem:
+                field = problem.field if problem.field != "body.camera_pose" else (
+                    field_name if body.camera_pose is not None else f"body.camera_poses[{i}]")
+                request.app.state.volume_counter.labels(outcome=problem.kind).inc()
+                raise ProblemError(422, f"image {i}: {problem}", field=field, title="Level Not Readable",
+                                   type=f"urn:labpour:problem:{problem.kind}", image=i, **problem.details) from problem
+            timings = VolumeTimings(decode_ms=decode_ms, preprocess_ms=seg.timings_ms["preprocess_ms"],
+                                    sde_ms=seg.timings_ms["sde_ms"], level_ms=est.timings_ms["total_ms"],
+                                    total_ms=decode_ms + seg.timings_ms["preprocess_ms"] + seg.timings_ms["sde_ms"]
+                                    + est.timings_ms["total_ms"])
+            results.append(ImageVolume(
+                index=i, volume_ml=est.volume_ml, interval_low_ml=est.interval_ml[0], interval_high_ml=est.interval_ml[1],
+                vessel_found=True, vessel_confidence=seg.confidence, vessel_pixel_fraction=seg.fraction, width=width,
+                height=height, fill_height_mm=est.fill_height_m * 1000.0, camera_elevation_deg=est.elevation_deg,
+                low_confidence=est.low_confidence, warnings=est.warnings,
+                masks_png={k: _png_b64(v.astype(np.uint8) * 255) for k, v in zip(("vessel", "liquid", "opening"),
+                                                                                  seg.masks, strict=True)}
+                if body.return_masks else None,
+                timings=timings))
+    request.app.state.volume_counter.labels(outcome="ok").inc()
+    return EstimateVolumeResponse(
+        volume_ml=float(np.mean([r.volume_ml for r in results])),
+        interval_low_ml=float(np.mean([r.interval_low_ml for r in results])),
+        interval_high_ml=float(np.mean([r.interval_high_ml for r in results])),
+        vessel_found=True, vessel_confidence=float(min(r.vessel_confidence for r in results)),
+        method="geometry", model_variant="level", low_confidence=any(r.low_confidence for r in results),
+        vessel=body.vessel, vessel_volume_ml=body.vessel_volume_ml, model_version=level.version, backend="onnxruntime",
+        images=results, total_ms=(time.perf_counter() - started) * 1000)
+
+
 def _check_intrinsics(intrinsics: CameraIntrinsics, images: list[tuple[np.ndarray, float]]) -> None:
     for i, (rgb, _) in enumerate(images):
         h, w = rgb.shape[:2]
@@ -282,6 +365,15 @@ def create_app(settings: VisionSettings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.inference_lock = asyncio.Lock()
         app.state.estimator, app.state.estimator_error = None, "not loaded yet"
+        app.state.level_estimator, app.state.level_error = None, "not loaded yet"
+        try:
+            from labpour.vision.level.estimator import LevelEstimator
+
+            app.state.level_estimator = await run_in_threadpool(LevelEstimator, settings.models_dir,
+                                                                settings.inference_threads)
+        except Exception as exc:  # the SDE/LVE path still serves; requests with a camera pose get 503
+            app.state.level_error = f"{type(exc).__name__}: {exc}"
+            log.error("level reader not loaded", extra={"error": app.state.level_error})
         try:
             from labpour.vision.inference import VolumeEstimator
 
@@ -295,6 +387,8 @@ def create_app(settings: VisionSettings | None = None) -> FastAPI:
     def models_ready(app: FastAPI) -> str | None:
         if getattr(app.state, "estimator", None) is None:
             return f"volume models not loaded: {getattr(app.state, 'estimator_error', 'starting')}"
+        if getattr(app.state, "level_estimator", None) is None:
+            return f"level reader not loaded: {getattr(app.state, 'level_error', 'starting')}"
         return None
 
     app = create_service_app(name=SERVICE_NAME, version=__version__, settings=settings,

@@ -23,7 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from labpour.render.camera import D415_INTRINSICS_640x480
+from labpour.render.camera import D415_INTRINSICS_640x480, Intrinsics
 
 MODELS_DIR = Path(__file__).parent / "models"
 MIN_VESSEL_FRACTION = 0.002  # of the image's pixels
@@ -43,6 +43,18 @@ class Estimate:
     depths: dict[str, np.ndarray] = field(default_factory=dict)  # masked by the predicted masks
     log_depths: np.ndarray | None = None  # 3×H×W, the depth heads' raw output
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class Segmentation:
+    masks: np.ndarray  # 3×H×W bool: vessel, liquid, opening, in the training view
+    log_depths: np.ndarray  # 3×H×W
+    found: bool
+    confidence: float
+    fraction: float
+    view_intrinsics: Intrinsics  # of the training view the masks are in (same camera pose as the image)
+    timings_ms: dict[str, float]
+    started: float
 
 
 def training_intrinsics(hw: tuple[int, int]) -> tuple[float, float, float]:
@@ -139,8 +151,8 @@ class VolumeEstimator:
             return (volume_ml, volume_ml)
         return (max(0.0, volume_ml * quantiles[0]), volume_ml * quantiles[1])
 
-    def estimate(self, rgb: np.ndarray, *, vessel_volume_ml: float | None = None,
-                 intrinsics: tuple[float, float, float, float] | None = None, keep_maps: bool = False) -> Estimate:
+    def segment(self, rgb: np.ndarray, intrinsics: tuple[float, float, float, float] | None = None) -> Segmentation:
+        """The SDE on the image warped to the training camera: masks, depths and whether a vessel is there."""
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         view = to_training_view(rgb, self.input_hw, intrinsics)
@@ -150,7 +162,6 @@ class VolumeEstimator:
         timings["sde_ms"] = (time.perf_counter() - t1) * 1000
         probs = _softmax_foreground(logits[0])  # 3×H×W
         masks = probs > 0.5
-        depths = np.exp(log_depths[0]).astype(np.float32)
         vessel = masks[0]
         fraction = float(vessel.mean())
         confidence = float(probs[0][vessel].mean()) if vessel.any() else float(probs[0].max())
@@ -159,6 +170,17 @@ class VolumeEstimator:
         # 43 % vessel mask at confidence 0.80), so they are rejected before its masks are trusted.
         structured = float(cv2.Laplacian(cv2.cvtColor(view, cv2.COLOR_RGB2GRAY), cv2.CV_32F).std()) >= MIN_IMAGE_STRUCTURE
         found = structured and fraction >= MIN_VESSEL_FRACTION and confidence >= MIN_VESSEL_CONFIDENCE
+        focal, cx, cy = training_intrinsics(self.input_hw)
+        view_intrinsics = Intrinsics(focal, focal, cx, cy, self.input_hw[1], self.input_hw[0])
+        return Segmentation(masks=masks, log_depths=log_depths[0], found=found, confidence=confidence,
+                            fraction=fraction, view_intrinsics=view_intrinsics, timings_ms=timings, started=t0)
+
+    def estimate(self, rgb: np.ndarray, *, vessel_volume_ml: float | None = None,
+                 intrinsics: tuple[float, float, float, float] | None = None, keep_maps: bool = False) -> Estimate:
+        seg = self.segment(rgb, intrinsics)
+        timings = seg.timings_ms
+        masks = seg.masks
+        depths = np.exp(seg.log_depths).astype(np.float32)
         variant = "depth_volume" if vessel_volume_ml is not None and "depth_volume" in self.variants else "depth"
         t2 = time.perf_counter()
         maps = np.stack([depths[0] * masks[0], depths[1] * masks[1]])[None].astype(np.float32)
@@ -170,9 +192,9 @@ class VolumeEstimator:
         volume = float(self._run(f"lve_{variant}", inputs)[0].reshape(-1)[0])
         volume = max(volume, 0.0)
         timings["lve_ms"] = (time.perf_counter() - t2) * 1000
-        timings["total_ms"] = (time.perf_counter() - t0) * 1000
+        timings["total_ms"] = (time.perf_counter() - seg.started) * 1000
         return Estimate(volume_ml=volume, interval_ml=self.interval(variant, volume), variant=variant,
-                        vessel_found=found, vessel_confidence=confidence, vessel_pixel_fraction=fraction,
+                        vessel_found=seg.found, vessel_confidence=seg.confidence, vessel_pixel_fraction=seg.fraction,
                         masks=dict(zip(("vessel", "liquid", "opening"), masks, strict=True)) if keep_maps else {},
                         depths=dict(zip(("vessel", "liquid", "opening"), depths * masks, strict=True))
-                        if keep_maps else {}, log_depths=log_depths[0] if keep_maps else None, timings_ms=timings)
+                        if keep_maps else {}, log_depths=seg.log_depths if keep_maps else None, timings_ms=timings)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -64,6 +65,8 @@ class CameraView:
     #: The twin's own liquid volume of the container (``X-True-Volume-mL``): for reports, not for decisions.
     true_volume_ml: float | None = None
     distance_m: float | None = None
+    #: The camera's 4×4 pose in the shown container's catalogue frame (``X-Camera-Pose``; OpenCV camera axes).
+    camera_pose: list[list[float]] | None = None
     headers: dict[str, str] = field(default_factory=dict)
 
 
@@ -81,12 +84,23 @@ def _intrinsics(text: str | None) -> dict[str, float] | None:
     return {k: float(v) for k, v in zip(("fx", "fy", "cx", "cy"), values, strict=True) if v is not None}
 
 
+def _matrix(text: str | None) -> list[list[float]] | None:
+    try:
+        value = json.loads(text) if text else None
+    except json.JSONDecodeError:
+        return None
+    if not (isinstance(value, list) and len(value) == 4 and all(isinstance(r, list) and len(r) == 4 for r in value)):
+        return None
+    return [[float(v) for v in row] for row in value]
+
+
 def parse_camera_view(reply: httpx.Response) -> CameraView:
     headers = {k.lower(): v for k, v in reply.headers.items()}
     return CameraView(png=reply.content, target=headers.get("x-target"), container=headers.get("x-container"),
                       location=headers.get("x-location"), intrinsics=_intrinsics(headers.get("x-intrinsics")),
                       true_volume_ml=_number(headers.get("x-true-volume-ml")),
-                      distance_m=_number(headers.get("x-camera-distance-m")), headers=headers)
+                      distance_m=_number(headers.get("x-camera-distance-m")),
+                      camera_pose=_matrix(headers.get("x-camera-pose")), headers=headers)
 
 
 def camera_view(target: str | None = None, *, depth: bool = False, view: int = 1) -> Call[CameraView]:

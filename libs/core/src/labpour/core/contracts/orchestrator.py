@@ -127,7 +127,10 @@ class InventoryEntry(BaseModel):
     container: str = Field(description="Catalogue name of the container.", examples=["Cell_Flask_160mL"])
     location: str = Field(min_length=1, max_length=100)
     contents: str = Field(min_length=1, max_length=40, description="cells, media, wash, trypsin, waste, empty.")
-    volume_ml: float = Field(ge=0)
+    volume_ml: float | None = Field(None, ge=0, description="What it holds (mL); null or absent: not known. An unknown "
+                                                            "fill is believed uniform over the container's capacity "
+                                                            "until the camera reads it, so the first camera estimate "
+                                                            "sets it.")
     volume_sd_ml: float | None = Field(None, ge=0, description="How well the volume is known (mL); default: the "
                                                                "orchestrator's entered_volume_sd_fraction of it.")
     capped: bool = True

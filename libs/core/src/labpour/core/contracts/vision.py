@@ -9,9 +9,11 @@ found — the body gives the confidence —, invalid field).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import AfterValidator, BaseModel, Field
+
+from labpour.core.transforms import rigid_transform_problem
 
 MAX_IMAGE_BYTES = 10 * 1024 * 1024
 MAX_IMAGE_PIXELS = 20_000_000
@@ -27,6 +29,22 @@ class CameraIntrinsics(BaseModel):
     cy: float = Field(ge=0, le=100_000)
 
 
+def _rigid(matrix: list[list[float]]) -> list[list[float]]:
+    problem = rigid_transform_problem(matrix)
+    if problem:
+        raise ValueError(problem)
+    return matrix
+
+
+CameraToContainer = Annotated[
+    list[Annotated[list[float], Field(min_length=4, max_length=4)]],
+    Field(min_length=4, max_length=4, description=(
+        "The camera's pose relative to the vessel: the 4×4 rigid transform (row-major, metres) taking points from the "
+        "camera frame (OpenCV axes: x right, y down, z along the optical axis) to the vessel's catalogue frame "
+        "(labpour.core.containers: z up the vessel's axis, origin at its inner bottom's level).")),
+    AfterValidator(_rigid)]
+
+
 class EstimateVolumeRequest(BaseModel):
     """JSON form of the request. ``images_base64`` holds one or more PNG/JPEG images."""
 
@@ -37,6 +55,13 @@ class EstimateVolumeRequest(BaseModel):
     vessel_volume_ml: float | None = Field(None, gt=0, le=10_000,
                                            description="Vessel (brim) volume; overrides the catalogue's.")
     intrinsics: CameraIntrinsics | None = None
+    camera_pose: CameraToContainer | None = Field(
+        None, description="With `vessel`: the level is read with the catalogue geometry from this pose (method "
+                          "`geometry`) in every image; the gateway's `GET /camera` sends it as `X-Camera-Pose`.")
+    camera_poses: list[CameraToContainer] | None = Field(
+        None, min_length=1, max_length=MAX_BATCH_IMAGES,
+        description="One camera pose per image, in the images' order (views from different sides); instead of "
+                    "`camera_pose`.")
     return_masks: bool = Field(False, description="Include the vessel/liquid/opening masks as PNG (base64).")
     return_depth: bool = Field(False, description="Include the segmented depth maps as 16-bit PNG in mm (base64).")
 
@@ -45,7 +70,8 @@ class VolumeTimings(BaseModel):
     decode_ms: float
     preprocess_ms: float
     sde_ms: float
-    lve_ms: float
+    lve_ms: float = Field(0.0, description="The LVE regression (method sde_lve).")
+    level_ms: float = Field(0.0, description="The view checks, wall strip and level reader (method geometry).")
     total_ms: float
 
 
@@ -59,6 +85,12 @@ class ImageVolume(BaseModel):
     vessel_pixel_fraction: float
     width: int
     height: int
+    fill_height_mm: float | None = Field(None, description="Method geometry: the liquid's surface above the vessel's "
+                                                            "inner bottom.")
+    camera_elevation_deg: float | None = Field(None, description="Method geometry: the camera above the horizontal, "
+                                                                 "seen from the vessel.")
+    low_confidence: bool = Field(False, description="The reading is flagged: see `warnings`.")
+    warnings: list[str] = Field(default_factory=list)
     masks_png: dict[str, str] | None = Field(None, description="name → base64 PNG (0/255), at the model's input size.")
     depth_png: dict[str, str] | None = Field(None, description="name → base64 16-bit PNG of depth in mm.")
     timings: VolumeTimings
@@ -71,8 +103,14 @@ class EstimateVolumeResponse(BaseModel):
     interval_confidence: float = Field(0.9, description="Nominal coverage of the interval (held-out calibration).")
     vessel_found: bool
     vessel_confidence: float
-    model_variant: Literal["depth", "depth_volume"] = Field(
-        description="depth: segmented depth maps only; depth_volume: plus the vessel volume.")
+    method: Literal["geometry", "sde_lve"] = Field(
+        "sde_lve", description="geometry: the liquid line read along the catalogue vessel's wall projected from "
+                               "`camera_pose`; sde_lve: the paper's two-step CNN (segmentation and depth, then regression).")
+    model_variant: Literal["level", "depth", "depth_volume"] = Field(
+        description="level: the geometry method's level reader; depth: segmented depth maps only; depth_volume: plus "
+                    "the vessel volume.")
+    low_confidence: bool = Field(False, description="Some image's reading is flagged (see the images' `warnings`); "
+                                                    "do not trust it without a second source.")
     vessel: str | None = None
     vessel_volume_ml: float | None = None
     model_version: str

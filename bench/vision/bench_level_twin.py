@@ -1,0 +1,124 @@
+"""The camera as an instrument: the twin's camera, the vision service, and how close the volume comes.
+
+For the media bottle (Gibco_500mL) and a flask (Cell_Flask_160mL), ten fills from 5 % to 95 % of the
+container's capacity: ``POST /reset {"liquid_ml": {...}}`` on the gateway, ``GET /camera`` (the cell's
+fixed camera), then ``POST /estimate-volume`` on the vision service with the image, the intrinsics and
+the camera pose from the reply's headers (method geometry). Side by side, the same images without the
+pose (the paper's SDE + LVE with the vessel volume). Both services run on loopback ports, as deployed.
+
+``python -m bench.vision.bench_level_twin [--levels 10]`` prints a table and writes
+``bench/results/vision_level_twin.{md,json}`` (date, commit, machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from labpour.core.containers import get_container
+from labpour.core.testing import serve_app
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+OBJECTS = {"media_bottle": "Gibco_500mL", "flask_2": "Cell_Flask_160mL"}
+
+
+def context() -> dict[str, Any]:
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
+    load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
+    return {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "commit": commit or "unknown",
+            "machine": f"{platform.machine()} {platform.node()}, {__import__('os').cpu_count()} CPUs, load {load}"}
+
+
+def estimate(vision: httpx.Client, png: bytes, headers: dict[str, str], vessel: str, with_pose: bool) -> dict[str, Any]:
+    fx, fy, cx, cy = headers["x-intrinsics"].split(",")
+    data = {"vessel": vessel, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    if with_pose:
+        data["camera_pose"] = headers["x-camera-pose"]
+    started = time.perf_counter()
+    reply = vision.post("/estimate-volume", files={"image": ("view.png", png, "image/png")}, data=data)
+    elapsed = (time.perf_counter() - started) * 1000
+    if reply.status_code != 200:
+        return {"status": reply.status_code, "detail": reply.json().get("detail"), "ms": elapsed}
+    body = reply.json()
+    return {"status": 200, "volume_ml": body["volume_ml"], "low_ml": body["interval_low_ml"],
+            "high_ml": body["interval_high_ml"], "low_confidence": body.get("low_confidence", False), "ms": elapsed}
+
+
+def summary(rows: list[dict[str, Any]], key: str) -> dict[str, Any]:
+    ok = [r for r in rows if r[key]["status"] == 200]
+    errors = [abs(r[key]["volume_ml"] - r["true_ml"]) for r in ok]
+    ape = [abs(r[key]["volume_ml"] - r["true_ml"]) / r["true_ml"] * 100 for r in ok]
+    covered = [r[key]["low_ml"] <= r["true_ml"] <= r[key]["high_ml"] for r in ok]
+    return {"n": len(rows), "answered": len(ok), "mape_pct": statistics.fmean(ape) if ape else None,
+            "worst_error_ml": max(errors) if errors else None, "coverage_90": statistics.fmean(covered) if covered else None,
+            "p50_ms": statistics.median([r[key]["ms"] for r in rows])}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--levels", type=int, default=10)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
+
+    from labpour.gateway.app import create_app as gateway_app
+    from labpour.gateway.settings import GatewaySettings
+    from labpour.vision.app import create_app as vision_app
+    from labpour.vision.settings import VisionSettings
+
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as state:
+        gateway = gateway_app(GatewaySettings(state_dir=Path(state) / "gw", speed_factor="max", serve_ur_sockets=False,
+                                              log_level="WARNING"))
+        vision = vision_app(VisionSettings(state_dir=Path(state) / "vision", log_level="WARNING"))
+        with serve_app(gateway) as gateway_url, serve_app(vision) as vision_url, \
+                httpx.Client(base_url=gateway_url, timeout=120) as gw, httpx.Client(base_url=vision_url, timeout=120) as vi:
+            for name, vessel in OBJECTS.items():
+                capacity = get_container(vessel).capacity_ml
+                for k in range(args.levels):
+                    fraction = 0.05 + 0.9 * k / max(args.levels - 1, 1)
+                    volume = round(fraction * capacity, 1)
+                    reset = gw.post("/reset", json={"liquid_ml": {name: volume}})
+                    reset.raise_for_status()
+                    shot = gw.get("/camera", params={"target": name})
+                    shot.raise_for_status()
+                    headers = {k.lower(): v for k, v in shot.headers.items()}
+                    row = {"object": name, "vessel": vessel, "true_ml": volume, "fraction": fraction,
+                           "geometry": estimate(vi, shot.content, headers, vessel, True),
+                           "sde_lve": estimate(vi, shot.content, headers, vessel, False)}
+                    rows.append(row)
+                    g = row["geometry"]
+                    print(f"{vessel:18s} true {volume:7.1f}  geometry {g.get('volume_ml', float('nan')):7.1f} "
+                          f"[{g.get('low_ml', float('nan')):6.1f}, {g.get('high_ml', float('nan')):6.1f}] "
+                          f"{g['ms']:5.0f} ms   sde_lve {row['sde_lve'].get('volume_ml', float('nan')):7.1f}", flush=True)
+    result = {**context(), "levels": args.levels, "rows": rows,
+              "summary": {vessel: {m: summary([r for r in rows if r["vessel"] == vessel], m) for m in ("geometry", "sde_lve")}
+                          for vessel in OBJECTS.values()}}
+    result["summary"]["all"] = {m: summary(rows, m) for m in ("geometry", "sde_lve")}
+    lines = ["# The twin's camera through the vision service", "",
+             f"{result['date']} · commit {result['commit']} · {result['machine']}", "",
+             f"{args.levels} fills from 5 % to 95 % of capacity per container (`python -m bench.vision.bench_level_twin`).", "",
+             "| container | method | answered | MAPE % | worst error mL | 90 % interval coverage | p50 ms over HTTP |",
+             "|---|---|---|---|---|---|---|"]
+    for vessel, by_method in result["summary"].items():
+        for method, s in by_method.items():
+            fmt = (lambda v, f: f.format(v) if v is not None else "–")  # noqa: E731
+            lines.append(f"| {vessel} | {method} | {s['answered']}/{s['n']} | {fmt(s['mape_pct'], '{:.2f}')} | "
+                         f"{fmt(s['worst_error_ml'], '{:.1f}')} | {fmt(s['coverage_90'], '{:.2f}')} | {s['p50_ms']:.0f} |")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "vision_level_twin.md").write_text("\n".join(lines) + "\n")
+    (args.out / "vision_level_twin.json").write_text(json.dumps(result, indent=1))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

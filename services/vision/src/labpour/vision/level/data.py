@@ -1,0 +1,175 @@
+"""Renders for the level reader: ``python -m labpour.vision.level.data --out DIR --count N``.
+
+Sample ``i`` shows catalogue container ``i % 12`` with a volume uniform from 3 % to 97 % of its capacity,
+seen from an elevation of 30–70° (the range a fixed cell camera can read a level from), aimed near the
+container's middle from 1.5–3.2 container sizes (log-uniform; the size is the larger of its height and
+width) from its opening. The image is a 480×360 crop of the cell's 640×480 D415 (its focal length,
+608 px): the container gets as many pixels as the cell's camera gives it (which sees the media bottle
+from 1.6 sizes, a flask from 2.2) at half the cost of the whole frame. Everything else is drawn
+from seed ``base_seed + i`` by :func:`labpour.render.render_container_view`. Sample ``i`` is held out (``split: test``) when
+``(i // 12) % 10 == 0``.
+
+Each sample is three small files: ``NNNNNN.png`` (RGB), ``NNNNNN.npz`` (bit-packed ground-truth masks
+and float16 depths in metres) and ``NNNNNN.json`` (container, volume, fill height, intrinsics, camera
+pose and the render's metadata; written last, so its presence marks the sample complete). Resumable:
+complete samples are skipped. Deterministic: the same index and base seed give the same image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ELEVATION_RANGE_DEG = (30.0, 70.0)
+DISTANCE_RANGE_SIZES = (1.5, 3.2)  # distance from the opening, in container sizes (larger of height and width)
+FILL_RANGE = (0.03, 0.97)  # fractions of capacity
+TEST_EVERY = 10
+MASK_NAMES = ("vessel", "liquid", "opening")
+CELL_FOCAL_PX = 608.25  # the D415 colour camera at 640×480 (labpour.render.camera), square pixels
+
+
+def container_names() -> list[str]:
+    from labpour.core.containers import CONTAINERS
+
+    return list(CONTAINERS)
+
+
+def is_test_index(index: int, n_containers: int) -> bool:
+    return (index // n_containers) % TEST_EVERY == 0
+
+
+def plan_sample(index: int, base_seed: int, names: list[str] | None = None) -> dict[str, Any]:
+    """Container, volume and view of sample ``index``: a pure function of its arguments."""
+    from labpour.core.containers import get_container
+
+    names = names or container_names()
+    name = names[index % len(names)]
+    container = get_container(name)
+    rng = np.random.default_rng([base_seed, index, 7])
+    volume = round(float(rng.uniform(*FILL_RANGE)) * float(container.capacity_ml), 2)
+    log_lo, log_hi = (math.log(d) for d in DISTANCE_RANGE_SIZES)
+    low, high = container.outer_bounding_box_m
+    size = float(max(high[2] - low[2], high[0] - low[0], high[1] - low[1]))
+    height = float(container.outer_height_m)
+    look_at = [float(rng.normal(0.0, 0.05 * height)), float(rng.normal(0.0, 0.05 * height)),
+               float(rng.uniform(0.35, 0.65) * container.rim_height_m)]
+    return {"index": index, "vessel": name, "volume_ml": volume,
+            "fill_height_m": float(container.fill_height_for_volume(volume)),
+            "seed": base_seed + index, "elevation_deg": float(rng.uniform(*ELEVATION_RANGE_DEG)),
+            "distance_m": float(math.exp(rng.uniform(log_lo, log_hi)) * size), "look_at": look_at,
+            "split": "test" if is_test_index(index, len(names)) else "train"}
+
+
+def render_sample(out: Path, plan: dict[str, Any], *, width: int, height: int, spp: int,
+                  focal_px: float | None = None) -> dict[str, Any]:
+    from PIL import Image
+
+    from labpour.render import render_container_view
+
+    result = render_container_view(plan["vessel"], plan["volume_ml"], seed=plan["seed"], width=width, height=height,
+                                   spp=spp, distance_m=plan["distance_m"], elevation_deg=plan["elevation_deg"],
+                                   look_at=tuple(plan["look_at"]), focal_px=focal_px)
+    stem = out / f"{plan['index']:06d}"
+    Image.fromarray(result.rgb).save(stem.with_suffix(".png"), optimize=False, compress_level=6)
+    arrays: dict[str, np.ndarray] = {"shape": np.array(result.rgb.shape[:2])}
+    for key in MASK_NAMES:
+        arrays[f"mask_{key}"] = np.packbits(result.masks[key])
+        arrays[f"depth_{key}"] = result.depths[key].astype(np.float16)
+    np.savez_compressed(stem.with_suffix(".npz"), **arrays)
+    intr = result.intrinsics
+    meta = {**plan, "render": result.meta,
+            "intrinsics": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
+                           "width": intr.width, "height": intr.height},
+            "camera_to_container": result.camera_pose.to_list()}
+    stem.with_suffix(".json").write_text(json.dumps(meta))
+    return meta
+
+
+def read_sample(stem: Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """The RGB image and the metadata of one sample (``stem`` without suffix)."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(stem.with_suffix(".png")).convert("RGB"))
+    return rgb, json.loads(stem.with_suffix(".json").read_text())
+
+
+def read_ground_truth(stem: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Ground-truth masks (bool) and depths (float32 m) of one sample."""
+    with np.load(stem.with_suffix(".npz")) as data:
+        h, w = (int(v) for v in data["shape"])
+        masks = {k: np.unpackbits(data[f"mask_{k}"])[: h * w].reshape(h, w).astype(bool) for k in MASK_NAMES}
+        depths = {k: data[f"depth_{k}"].astype(np.float32) for k in MASK_NAMES}
+    return masks, depths
+
+
+def complete_stems(folder: Path, split: str | None = None) -> list[Path]:
+    stems = []
+    for meta_path in sorted(folder.glob("*.json")):
+        if not meta_path.stem.isdigit():
+            continue
+        if split is not None and json.loads(meta_path.read_text())["split"] != split:
+            continue
+        stems.append(meta_path.with_suffix(""))
+    return stems
+
+
+def _render_one(args: tuple[str, dict[str, Any], int, int, int, float]) -> float:
+    out, plan, width, height, spp, focal_px = args
+    started = time.perf_counter()
+    render_sample(Path(out), plan, width=width, height=height, spp=spp, focal_px=focal_px)
+    return time.perf_counter() - started
+
+
+def generate(out: Path, count: int, *, base_seed: int = 5000, width: int = 480, height: int = 360, spp: int = 4,
+             focal_px: float = CELL_FOCAL_PX, workers: int = 2, progress: bool = True) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    names = container_names()
+    todo = [plan_sample(i, base_seed, names) for i in range(count)
+            if not (out / f"{i:06d}.json").is_file()]
+    started = time.perf_counter()
+    with open(out / "generate.log", "a") as log, ProcessPoolExecutor(workers) as pool, \
+            tqdm(total=count, initial=count - len(todo), desc="render", unit="img", disable=not progress) as bar:
+        jobs = pool.map(_render_one, [(str(out), plan, width, height, spp, focal_px) for plan in todo])
+        for n, _seconds in enumerate(jobs, 1):
+            bar.update(1)
+            if n % 25 == 0 or n == len(todo):
+                minutes = (time.perf_counter() - started) / 60.0
+                log.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "rendered": n, "left": len(todo) - n,
+                                      "images_per_minute": round(n / minutes, 1)}) + "\n")
+                log.flush()
+    summary = {"count": count, "rendered_this_run": len(todo), "minutes": round((time.perf_counter() - started) / 60, 2),
+               "width": width, "height": height, "spp": spp, "focal_px": focal_px, "base_seed": base_seed}
+    (out / "generate_summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("var/vision/level"))
+    parser.add_argument("--count", type=int, default=600, help="total samples wanted (resumes up to this)")
+    parser.add_argument("--seed", type=int, default=5000, help="base seed; sample i uses seed + i")
+    parser.add_argument("--width", type=int, default=480)
+    parser.add_argument("--height", type=int, default=360)
+    parser.add_argument("--focal-px", type=float, default=CELL_FOCAL_PX, help="focal length in pixels (the D415's at 640×480)")
+    parser.add_argument("--spp", type=int, default=4)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    print(json.dumps(generate(args.out, args.count, base_seed=args.seed, width=args.width, height=args.height,
+                              spp=args.spp, focal_px=args.focal_px, workers=args.workers,
+                              progress=not args.no_progress)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""The level reader as served: image + named vessel + camera pose → fill height and volume (ONNX Runtime).
+
+Before reading, the view is checked (each failure is a :class:`ViewProblem`, answered 422):
+
+- the pose must put the whole vessel in front of the camera and inside the image;
+- the camera must look at the wall from the side, not from straight above (``MAX_ELEVATION_DEG``):
+  from above the liquid line and the floor project to the same pixels;
+- where a vessel mask is given (the SDE's, see :mod:`labpour.vision.inference`), the vessel projected
+  from the catalogue must cover what the mask segments (``MIN_SILHOUETTE_IOU``): a wrong vessel name
+  or a wrong pose shows as a silhouette in the wrong place.
+
+A reading outside the elevations the model was trained on, or whose distribution is spread over
+many rows, is returned flagged ``low_confidence`` with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from labpour.render.camera import CameraPose, Intrinsics
+from labpour.vision.level import strips
+from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_and_interval
+
+MAX_ELEVATION_DEG = 75.0
+TRAINED_ELEVATION_DEG = (30.0, 70.0)
+MIN_SILHOUETTE_IOU = 0.5
+MIN_IN_VIEW_FRACTION = 0.97
+MIN_PEAK_PROBABILITY = 0.5
+SILHOUETTE_RINGS = 24
+SILHOUETTE_ANGLES = 48
+
+
+class ViewProblem(ValueError):
+    """The view cannot be read: ``field`` names the request field at fault, ``kind`` the problem type."""
+
+    def __init__(self, message: str, *, field: str, kind: str, **details: Any) -> None:
+        super().__init__(message)
+        self.field = field
+        self.kind = kind
+        self.details = details
+
+
+@dataclass
+class LevelEstimate:
+    volume_ml: float
+    interval_ml: tuple[float, float]
+    fill_height_m: float
+    elevation_deg: float
+    low_confidence: bool
+    warnings: list[str] = field(default_factory=list)
+    silhouette_iou: float | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def outer_rings(container: Any) -> np.ndarray:
+    """Points on the container's outside, SILHOUETTE_RINGS heights × SILHOUETTE_ANGLES × 3 (container frame)."""
+    st = container.outer_stations
+    z = np.linspace(st.z_bottom, st.z_top, SILHOUETTE_RINGS)
+    cx, a, b, r = st.at(z)
+    angle = np.linspace(0.0, 2 * math.pi, SILHOUETTE_ANGLES, endpoint=False)
+    radius = strips._boundary_radius(angle[None, :] + 0 * z[:, None], a[:, None], b[:, None], r[:, None])
+    return np.stack([cx[:, None] + radius * np.cos(angle), radius * np.sin(angle),
+                     np.broadcast_to(z[:, None], radius.shape)], axis=-1)
+
+
+def silhouette(container: Any, pose: CameraPose, intrinsics: Intrinsics) -> tuple[np.ndarray, float]:
+    """The projected outside of the container as a mask, and the share of its outline inside the image.
+
+    Each slab between two neighbouring rings is convex, so its image is the convex hull of the two rings'.
+    """
+    rings = outer_rings(container)
+    uv, z = pose.project(rings.reshape(-1, 3), intrinsics)
+    if not (z > 1e-3).all():
+        return np.zeros((intrinsics.height, intrinsics.width), bool), 0.0
+    uv = uv.reshape(SILHOUETTE_RINGS, SILHOUETTE_ANGLES, 2)
+    inside = ((uv[..., 0] >= 0) & (uv[..., 0] <= intrinsics.width) & (uv[..., 1] >= 0) & (uv[..., 1] <= intrinsics.height))
+    mask = np.zeros((intrinsics.height, intrinsics.width), np.uint8)
+    for k in range(SILHOUETTE_RINGS - 1):
+        slab = np.concatenate([uv[k], uv[k + 1]]) - 0.5
+        hull = cv2.convexHull(np.round(slab * 16).astype(np.int32))
+        cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+    return mask.astype(bool), float(inside.mean())
+
+
+class LevelEstimator:
+    """Loads ``level.onnx`` and its calibration from the models folder's manifest; thread-safe."""
+
+    def __init__(self, models_dir: Path, threads: int = 2) -> None:
+        import onnxruntime as ort
+
+        manifest = json.loads((Path(models_dir) / "manifest.json").read_text())
+        entry = manifest.get("level")
+        if not entry:
+            raise FileNotFoundError(f"no level model in {models_dir}/manifest.json")
+        if entry["rows"] != strips.ROWS or entry["columns"] != strips.COLUMNS:
+            raise ValueError(f"level model expects {entry['rows']}×{entry['columns']} strips, the code makes "
+                             f"{strips.ROWS}×{strips.COLUMNS}")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        self._session = ort.InferenceSession(str(Path(models_dir) / entry["file"]), options,
+                                             providers=["CPUExecutionProvider"])
+        calibration = entry["interval_calibration"]
+        self.calibration = IntervalCalibration(scale=float(calibration["scale"]),
+                                               floor_rows=float(calibration["floor_rows"]))
+        self.manifest_entry = entry
+        self.version = str(entry.get("date", "unknown"))
+        self._lock = threading.Lock()
+
+    def check_view(self, container: Any, pose: CameraPose, intrinsics: Intrinsics,
+                   vessel_mask: np.ndarray | None = None, mask_intrinsics: Intrinsics | None = None
+                   ) -> tuple[float, float | None]:
+        """(elevation in degrees, silhouette IoU with ``vessel_mask`` or None); raises ViewProblem.
+
+        ``mask_intrinsics`` are those of the view the mask was segmented in (the same camera pose)."""
+        mask, in_view = silhouette(container, pose, intrinsics)
+        if in_view < MIN_IN_VIEW_FRACTION:
+            where = "behind the camera" if in_view == 0 else "partly outside the image"
+            raise ViewProblem(f"the pose puts {container.name} {where} ({in_view * 100:.0f} % of its outline in view)",
+                              field="body.camera_pose",
+                              kind="vessel-out-of-view", in_view_fraction=in_view)
+        middle = np.array([0.0, 0.0, 0.5 * float(container.fill_line_height_m)])
+        elevation = pose.elevation_deg(middle)
+        if elevation > MAX_ELEVATION_DEG:
+            raise ViewProblem(f"the camera looks at {container.name} from {elevation:.0f}° above the horizontal; from above "
+                              f"{MAX_ELEVATION_DEG:.0f}° the liquid line cannot be told from the floor",
+                              field="body.camera_pose", kind="level-not-visible", elevation_deg=elevation)
+        iou = None
+        if vessel_mask is not None:
+            segmented = vessel_mask.astype(bool)
+            if mask_intrinsics is not None:
+                mask, _ = silhouette(container, pose, mask_intrinsics)
+            union = (segmented | mask).sum()
+            iou = float((segmented & mask).sum() / union) if union else 0.0
+            if iou < MIN_SILHOUETTE_IOU:
+                raise ViewProblem(f"the image does not show {container.name} where the camera pose puts it (segmented vessel "
+                                  f"and projected catalogue silhouette overlap {iou:.2f} IoU, at least {MIN_SILHOUETTE_IOU} "
+                                  f"expected): a wrong vessel name or camera pose", field="body.vessel",
+                                  kind="vessel-mismatch", silhouette_iou=iou)
+        return elevation, iou
+
+    def estimate(self, rgb: np.ndarray, container: Any, pose: CameraPose, intrinsics: Intrinsics,
+                 vessel_mask: np.ndarray | None = None, mask_intrinsics: Intrinsics | None = None) -> LevelEstimate:
+        import time
+
+        t0 = time.perf_counter()
+        elevation, iou = self.check_view(container, pose, intrinsics, vessel_mask, mask_intrinsics)
+        t1 = time.perf_counter()
+        strip = strips.extract_strip(rgb, container, pose, intrinsics)
+        t2 = time.perf_counter()
+        logits = self._session.run(None, {"strips": strip.values[None]})[0][0]
+        t3 = time.perf_counter()
+        reading = read_rows(logits)
+        height, volume, low, high = volume_and_interval(container, reading, self.calibration)
+        warnings = []
+        if not TRAINED_ELEVATION_DEG[0] <= elevation <= TRAINED_ELEVATION_DEG[1]:
+            warnings.append(f"camera elevation {elevation:.0f}° is outside the {TRAINED_ELEVATION_DEG[0]:.0f}–"
+                            f"{TRAINED_ELEVATION_DEG[1]:.0f}° the level reader was trained on")
+        if reading.peak_probability < MIN_PEAK_PROBABILITY:
+            warnings.append(f"the liquid line is ambiguous: only {reading.peak_probability:.2f} of the probability lies "
+                            f"near its most likely height")
+        return LevelEstimate(volume_ml=volume, interval_ml=(low, high), fill_height_m=height, elevation_deg=elevation,
+                             low_confidence=bool(warnings), warnings=warnings, silhouette_iou=iou,
+                             timings_ms={"check_ms": (t1 - t0) * 1e3, "strip_ms": (t2 - t1) * 1e3,
+                                         "model_ms": (t3 - t2) * 1e3, "total_ms": (time.perf_counter() - t0) * 1e3})

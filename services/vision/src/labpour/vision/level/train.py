@@ -1,0 +1,307 @@
+"""Train, evaluate and export the level reader: ``python -m labpour.vision.level.train --data DIR --out RUN``.
+
+Laid out like torchvision's ``references/``: :func:`train_one_epoch`, :func:`evaluate`, :func:`main`.
+The strips of every sample are computed once and cached in the run folder (the training copies with
+the assumed camera pose jittered, as a calibration error would: 0.3° and 1 mm); each epoch then
+flips columns, permutes colour channels and adds noise. The checkpoint holds the model, the optimiser,
+the LR scheduler and the history, so running the same command again resumes. The run folder gets
+``history.json``, ``curves.png``, ``metrics.json``, ``results.md`` and ``scatter.png``; ``--export``
+writes ``level.onnx`` and its entry in the package's ``manifest.json`` (with the interval calibration).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from labpour.render.camera import CameraPose, Intrinsics
+from labpour.vision.level import data, strips
+from labpour.vision.level.model import LevelNet
+from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_and_interval
+
+STRIP_VERSION = 1
+TARGET_SIGMA_ROWS = 1.0
+ELEVATION_BANDS = ((30, 40), (40, 50), (50, 60), (60, 70))
+
+
+def jittered_pose(pose: CameraPose, rng: np.random.Generator, rotation_deg: float, translation_m: float) -> CameraPose:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = math.radians(rng.normal(0.0, rotation_deg))
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rotation = np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
+    matrix = pose.camera_to_container.copy()
+    matrix[:3, :3] = matrix[:3, :3] @ rotation
+    matrix[:3, 3] += rng.normal(0.0, translation_m, 3)
+    return CameraPose(matrix)
+
+
+def build_strips(folder: Path, split: str, cache: Path, copies: int, seed: int) -> dict[str, Any]:
+    """Strips, true rows and metadata of a split (cached: recomputed only when the samples change)."""
+    from labpour.core.containers import get_container
+
+    stems = data.complete_stems(folder, split)
+    key = hashlib.sha1(json.dumps([STRIP_VERSION, split, copies, seed, [s.name for s in stems]]).encode()).hexdigest()[:12]
+    path = cache / f"strips-{split}-{key}.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            return {"x": z["x"], "row": z["row"], "metas": json.loads(str(z["metas"]))}
+    rng = np.random.default_rng(seed)
+    xs, rows, metas = [], [], []
+    from tqdm import tqdm
+
+    for stem in tqdm(stems, desc=f"strips {split}", unit="sample"):
+        rgb, meta = data.read_sample(stem)
+        container = get_container(meta["vessel"])
+        pose = CameraPose(np.array(meta["camera_to_container"]))
+        intrinsics = Intrinsics(**meta["intrinsics"])
+        for copy in range(copies):
+            assumed = pose if copy == 0 else jittered_pose(pose, rng, 0.3, 0.001)
+            strip = strips.extract_strip(rgb, container, assumed, intrinsics)
+            xs.append(strip.values)
+            rows.append(float(strips.height_to_row(container, meta["fill_height_m"])))
+            metas.append({k: meta[k] for k in ("index", "vessel", "volume_ml", "fill_height_m", "elevation_deg",
+                                                "distance_m")} | {"row_spacing_px": strip.row_spacing_px})
+    out = {"x": np.stack(xs).astype(np.float16), "row": np.array(rows, np.float32), "metas": metas}
+    cache.mkdir(parents=True, exist_ok=True)
+    np.savez(path, x=out["x"], row=out["row"], metas=json.dumps(metas))
+    return out
+
+
+def soft_targets(rows: torch.Tensor) -> torch.Tensor:
+    grid = torch.arange(strips.ROWS, dtype=torch.float32)[None, :]
+    weights = torch.exp(-0.5 * ((grid - rows[:, None]) / TARGET_SIGMA_ROWS) ** 2)
+    return weights / weights.sum(dim=1, keepdim=True)
+
+
+def level_loss(logits: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    log_p = torch.log_softmax(logits, dim=1)
+    cross_entropy = -(soft_targets(rows) * log_p).sum(dim=1).mean()
+    expected = (log_p.exp() * torch.arange(strips.ROWS, dtype=torch.float32)[None, :]).sum(dim=1)
+    return cross_entropy + 0.05 * (expected - rows).abs().mean()
+
+
+def augment(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    n = x.shape[0]
+    flip = torch.rand(n, generator=generator) < 0.5
+    x = torch.where(flip[:, None, None, None], x.flip(3), x)
+    perm = torch.randperm(3, generator=generator)
+    x = torch.cat([x[:, perm], x[:, 3 + perm], x[:, 6:]], dim=1)
+    noise = torch.randn(x[:, :6].shape, generator=generator) * 0.15 * torch.rand(n, 1, 1, 1, generator=generator)
+    return torch.cat([x[:, :6] + noise * x[:, 6:7], x[:, 6:]], dim=1)
+
+
+def train_one_epoch(model: nn.Module, x: np.ndarray, rows: np.ndarray, optimizer: torch.optim.Optimizer,
+                    scheduler: torch.optim.lr_scheduler.LRScheduler, batch_size: int, generator: torch.Generator
+                    ) -> float:
+    model.train()
+    order = torch.randperm(len(x), generator=generator)
+    total, count = 0.0, 0
+    for start in range(0, len(x), batch_size):
+        idx = order[start:start + batch_size].numpy()
+        batch = augment(torch.from_numpy(x[idx].astype(np.float32)), generator)
+        target = torch.from_numpy(rows[idx])
+        loss = level_loss(model(batch), target)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        scheduler.step()
+        total += float(loss) * len(idx)
+        count += len(idx)
+    return total / count
+
+
+@torch.no_grad()
+def predict_logits(model: nn.Module, x: np.ndarray, batch_size: int = 256) -> np.ndarray:
+    model.eval()
+    return np.concatenate([model(torch.from_numpy(x[i:i + batch_size].astype(np.float32))).numpy()
+                           for i in range(0, len(x), batch_size)])
+
+
+def evaluate(logits: np.ndarray, rows: np.ndarray, metas: list[dict[str, Any]],
+             calibration: IntervalCalibration | None = None) -> dict[str, Any]:
+    """Height and volume errors on a split; with ``calibration``, the interval's coverage too."""
+    from labpour.core.containers import get_container
+
+    readings = [read_rows(v) for v in logits]
+    if calibration is None:
+        calibration = IntervalCalibration.fit(readings[0::2], rows[0::2])
+    records = []
+    for reading, true_row, meta in zip(readings, rows, metas, strict=True):
+        container = get_container(meta["vessel"])
+        height, volume, low, high = volume_and_interval(container, reading, calibration)
+        records.append({**meta, "row_error": reading.row - float(true_row),
+                        "height_error_mm": (height - meta["fill_height_m"]) * 1e3,
+                        "predicted_ml": volume, "low_ml": low, "high_ml": high,
+                        "ape": abs(volume - meta["volume_ml"]) / meta["volume_ml"] * 100.0,
+                        "covered": low <= meta["volume_ml"] <= high})
+
+    def summary(subset: list[dict[str, Any]]) -> dict[str, Any]:
+        if not subset:
+            return {"n": 0}
+        ape = np.array([r["ape"] for r in subset])
+        err = np.array([r["height_error_mm"] for r in subset])
+        return {"n": len(subset), "mape_pct": float(ape.mean()), "median_ape_pct": float(np.median(ape)),
+                "height_mae_mm": float(np.abs(err).mean()), "height_bias_mm": float(err.mean()),
+                "coverage_90": float(np.mean([r["covered"] for r in subset]))}
+
+    result: dict[str, Any] = {"all": summary(records),
+                              "coverage_check_half": summary(records[1::2])["coverage_90"],
+                              "calibration": {"scale": calibration.scale, "floor_rows": calibration.floor_rows}}
+    result["by_vessel"] = {name: summary([r for r in records if r["vessel"] == name])
+                           for name in sorted({r["vessel"] for r in records})}
+    result["by_elevation"] = {f"{lo}-{hi}": summary([r for r in records if lo <= r["elevation_deg"] < hi])
+                              for lo, hi in ELEVATION_BANDS}
+    result["records"] = records
+    return result
+
+
+def _plots(run: Path, history: list[dict[str, Any]], metrics: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].plot([h["epoch"] for h in history], [h["train_loss"] for h in history])
+    ax[0].set(xlabel="epoch", ylabel="training loss")
+    ax[1].plot([h["epoch"] for h in history], [h["test_mape_pct"] for h in history])
+    ax[1].set(xlabel="epoch", ylabel="held-out MAPE %")
+    fig.tight_layout()
+    fig.savefig(run / "curves.png", dpi=100)
+    plt.close(fig)
+    records = metrics["records"]
+    fig, ax = plt.subplots(figsize=(5, 5))
+    true = np.array([r["volume_ml"] for r in records])
+    pred = np.array([r["predicted_ml"] for r in records])
+    ax.loglog(true, pred, ".", alpha=0.6)
+    ax.loglog([true.min(), true.max()], [true.min(), true.max()], "k--", lw=1)
+    ax.set(xlabel="true volume mL", ylabel="estimated mL", title="held-out renders")
+    fig.tight_layout()
+    fig.savefig(run / "scatter.png", dpi=100)
+    plt.close(fig)
+
+
+def results_markdown(metrics: dict[str, Any], context: dict[str, Any]) -> str:
+    lines = ["# Level reader: held-out renders", "",
+             f"{context['date']} · commit {context['commit']} · {context['machine']} · data {context['data']}", "",
+             "| subset | n | MAPE % | median APE % | height MAE mm | height bias mm | 90 % interval coverage |",
+             "|---|---|---|---|---|---|---|"]
+
+    def row(name: str, s: dict[str, Any]) -> str:
+        if not s.get("n"):
+            return f"| {name} | 0 | | | | | |"
+        return (f"| {name} | {s['n']} | {s['mape_pct']:.2f} | {s['median_ape_pct']:.2f} | {s['height_mae_mm']:.2f} "
+                f"| {s['height_bias_mm']:+.2f} | {s['coverage_90']:.2f} |")
+
+    lines.append(row("all", metrics["all"]))
+    lines += [row(f"elevation {k}°", v) for k, v in metrics["by_elevation"].items()]
+    lines += [row(k, v) for k, v in metrics["by_vessel"].items()]
+    lines += ["", f"Interval: calibrated on the even half of the held-out split (scale {metrics['calibration']['scale']:.3f}), "
+              f"coverage on the odd half {metrics['coverage_check_half']:.2f}.", ""]
+    return "\n".join(lines)
+
+
+def run_context(data_dir: Path) -> dict[str, Any]:
+    import platform
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                check=False).stdout.strip() or "unknown"
+    except OSError:
+        commit = "unknown"
+    return {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "commit": commit,
+            "machine": f"{platform.machine()}, {torch.get_num_threads()} threads, {platform.processor() or 'cpu'}",
+            "data": str(data_dir)}
+
+
+def export_onnx(model: nn.Module, path: Path) -> None:
+    model.eval()
+    example = torch.zeros(1, strips.CHANNELS, strips.ROWS, strips.COLUMNS)
+    torch.onnx.export(model, (example,), str(path), input_names=["strips"], output_names=["row_logits"],
+                      dynamic_axes={"strips": {0: "batch"}, "row_logits": {0: "batch"}}, opset_version=17,
+                      dynamo=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, default=Path("var/vision/level"))
+    parser.add_argument("--out", type=Path, default=Path("var/vision/runs/level"))
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--copies", type=int, default=2, help="strips per training sample (the first unjittered)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--export", type=Path, default=None, help="models folder to write level.onnx and manifest into")
+    args = parser.parse_args(argv)
+
+    torch.manual_seed(args.seed)
+    run: Path = args.out
+    run.mkdir(parents=True, exist_ok=True)
+    train_set = build_strips(args.data, "train", run, args.copies, args.seed)
+    test_set = build_strips(args.data, "test", run, 1, args.seed)
+    print(f"train strips {len(train_set['x'])}, held-out {len(test_set['x'])}", flush=True)
+
+    model = LevelNet()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    steps_per_epoch = math.ceil(len(train_set["x"]) / args.batch_size)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch,
+                                                    pct_start=0.15)
+    generator = torch.Generator().manual_seed(args.seed)
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    checkpoint_path = run / "checkpoint.pt"
+    if checkpoint_path.is_file():
+        state = torch.load(checkpoint_path, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        generator.set_state(state["generator"])
+        history, start_epoch = state["history"], state["epoch"]
+        print(f"resumed after epoch {start_epoch}", flush=True)
+
+    for epoch in range(start_epoch, args.epochs):
+        started = time.perf_counter()
+        loss = train_one_epoch(model, train_set["x"], train_set["row"], optimizer, scheduler, args.batch_size, generator)
+        metrics = evaluate(predict_logits(model, test_set["x"]), test_set["row"], test_set["metas"])
+        history.append({"epoch": epoch + 1, "train_loss": loss, "test_mape_pct": metrics["all"]["mape_pct"],
+                        "test_height_mae_mm": metrics["all"]["height_mae_mm"], "seconds": time.perf_counter() - started})
+        print(json.dumps(history[-1]), flush=True)
+        torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                    "generator": generator.get_state(), "history": history, "epoch": epoch + 1, "args": vars(args)},
+                   checkpoint_path)
+        (run / "history.json").write_text(json.dumps(history, indent=1))
+
+    metrics = evaluate(predict_logits(model, test_set["x"]), test_set["row"], test_set["metas"])
+    context = run_context(args.data)
+    (run / "metrics.json").write_text(json.dumps({k: v for k, v in metrics.items() if k != "records"} | context, indent=1))
+    (run / "results.md").write_text(results_markdown(metrics, context))
+    _plots(run, history, metrics)
+    print(results_markdown(metrics, context))
+    if args.export is not None:
+        export_onnx(model, args.export / "level.onnx")
+        manifest_path = args.export / "manifest.json"
+        manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+        manifest["level"] = {"file": "level.onnx", "rows": strips.ROWS, "columns": strips.COLUMNS,
+                             "strip_version": STRIP_VERSION, "interval_calibration": metrics["calibration"],
+                             "held_out": {k: metrics["all"][k] for k in ("n", "mape_pct", "median_ape_pct", "height_mae_mm",
+                                                                          "coverage_90")},
+                             "coverage_check_half": metrics["coverage_check_half"], **context}
+        manifest_path.write_text(json.dumps(manifest, indent=1))
+        print(f"exported {args.export / 'level.onnx'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
