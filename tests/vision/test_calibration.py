@@ -305,6 +305,9 @@ def _break(document: dict, field: str, value: object) -> dict:
     ("camera_to_holder_m", [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "camera_to_holder_m: rotation part"),
     ("camera_to_holder_m", [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "camera_to_holder_m: must be a 4×4 matrix"),
     ("rms_px", KeyError, "rms_px: missing"),
+    ("images", KeyError, "images: missing"),
+    ("date", 20261217, "date: must be an ISO 8601 string"),
+    ("holder", KeyError, "holder: missing"),
 ])
 def test_malformed_file_names_the_field(tmp_path, capsys, field, value, message):
     path = tmp_path / "c.json"
@@ -340,3 +343,14 @@ def test_board_writes_a_printable_board(tmp_path, capsys):
         assert printed.size == (12 * 200, 9 * 200) and round(printed.info["dpi"][0]) == 254
         pixels = np.asarray(printed)
     assert (pixels == board_texture(9, 6, 25.0)).all()  # 254 dpi is 10 px/mm, the texture here 8 px/mm: 20 mm = 25 × 8 px
+
+
+@pytest.mark.parametrize(("board", "message"), [
+    (["--board", "9x9"], "--board: 9x9: a checkerboard needs different counts along its sides"),
+    (["--board", "nine"], "--board: 'nine' is not COLUMNSxROWS"),
+    (["--board", "9x6", "--charuco", "DICT_NONE"], "--charuco: unknown dictionary 'DICT_NONE'"),
+    (["--board", "9x6", "--square-mm", "-2"], "--square-mm: -2.0 must be a positive length"),
+])
+def test_bad_board_arguments_name_the_argument(tmp_path, capsys, board, message):
+    code, _, err = run("intrinsics", "--images", str(tmp_path), "--square-mm", "20", *board, capsys=capsys)
+    assert code == 1 and message in err, err

@@ -115,8 +115,8 @@ def board_from_args(args: argparse.Namespace) -> BoardSpec:
         columns, rows = (int(n) for n in args.board.lower().split("x"))
     except ValueError:
         raise CalibrationError(f"--board: {args.board!r} is not COLUMNSxROWS of inner corners, e.g. 9x6") from None
-    if columns < 2 or rows < 2:
-        raise CalibrationError(f"--board: {args.board}: a board needs at least 2x2 inner corners")
+    if columns < 3 or rows < 3:
+        raise CalibrationError(f"--board: {args.board}: a board needs at least 3 inner corners along each side")
     if not (math.isfinite(args.square_mm) and args.square_mm > 0):
         raise CalibrationError(f"--square-mm: {args.square_mm} must be a positive length")
     if args.charuco is None:
@@ -159,6 +159,8 @@ def detect_board(gray: np.ndarray, board: BoardSpec) -> tuple[np.ndarray, np.nda
         if ids is None or len(ids) < 6:
             return None
         ids = ids.ravel()
+        if len(set(ids % board.columns)) < 2 or len(set(ids // board.columns)) < 2:
+            return None  # corners along one line of the board fix no pose
         opencv_points = np.asarray(charuco_board.getChessboardCorners(), np.float32)[ids]
         objects = np.zeros((len(ids), 3), np.float32)  # OpenCV's frame: top-left outer corner, y down, z into the board
         objects[:, 0] = opencv_points[:, 0] - board.square_mm
@@ -264,6 +266,11 @@ def parse_calibration(data: object, *, require_holder: bool = True) -> CameraCal
                          "(OpenCV's k1 k2 p1 p2 [k3 ...])")
     coefficients = tuple(_number(c, f"intrinsics.distortion[{i}]") for i, c in enumerate(distortion))
     rms_px = _number(_field(data, "rms_px"), "rms_px")
+    if not isinstance(_field(data, "date"), str):
+        raise ValueError(f"date: must be an ISO 8601 string, not {data['date']!r}")
+    images = _field(data, "images")
+    if not isinstance(images, list) or not all(isinstance(name, str) for name in images):
+        raise ValueError("images: must be a list of file names")
     pose, holder_rms = None, None
     if "camera_to_holder_m" in data:
         problem = rigid_transform_problem(data["camera_to_holder_m"])
@@ -415,8 +422,12 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
     flags = 0 if args.k3 else cv2.CALIB_FIX_K3
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-9)
     while True:
-        rms, matrix, distortion, rvecs, tvecs = cv2.calibrateCamera(objects, points, size, None, None, flags=flags,
-                                                                    criteria=criteria)
+        try:
+            rms, matrix, distortion, rvecs, tvecs = cv2.calibrateCamera(objects, points, size, None, None, flags=flags,
+                                                                        criteria=criteria)
+        except cv2.error as exc:
+            raise CalibrationError(f"the calibration did not converge ({exc.err}): take views with the board tilted "
+                                   "different ways, not all from the same pose") from None
         errors = _view_errors(objects, points, matrix, distortion, rvecs, tvecs)
         worst = int(np.argmax(errors))
         limit = max(OUTLIER_FACTOR * float(np.median(errors)), OUTLIER_FLOOR_PX)
