@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -47,7 +48,7 @@ def _pixel_rays(camera: tuple[float, ...], distortion: tuple[float, ...]) -> np.
     pixels = np.stack([(u + 0.5) / SUPERSAMPLE - 0.5, (v + 0.5) / SUPERSAMPLE - 0.5], -1).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 40, 1e-12)
     rays = cv2.undistortPoints(pixels, np.reshape(camera, (3, 3)), np.array(distortion), None, None, None, criteria)
-    return rays.reshape(HEIGHT * SUPERSAMPLE, WIDTH * SUPERSAMPLE, 2)
+    return rays.reshape(HEIGHT * SUPERSAMPLE, WIDTH * SUPERSAMPLE, 2).astype(np.float32)
 
 
 def pixel_rays(camera: np.ndarray, distortion: np.ndarray) -> np.ndarray:
@@ -63,8 +64,7 @@ def render(texture: np.ndarray, rows: int, square_mm: float, board_in_camera: np
     """
     rays = pixel_rays(camera, distortion)
     plane = np.linalg.inv(board_in_camera[:3][:, [0, 1, 3]])  # ray (x, y, 1) → board (X, Y, 1) up to scale
-    homogeneous = rays @ plane[:, :2].T + plane[:, 2]
-    board_xy = homogeneous[..., :2] / homogeneous[..., 2:]
+    board_xy = cv2.perspectiveTransform(rays, plane)
     if bend_mm:
         board_xy = board_xy + bend_mm * np.sin(2 * np.pi * board_xy[..., ::-1] / np.array([70.0, 90.0]))
     map_x = ((2 * square_mm + board_xy[..., 0]) * PX_PER_MM - 0.5).astype(np.float32)
@@ -246,8 +246,11 @@ def test_undistort_gives_the_pinhole_image_of_the_camera(calibrated, tmp_path):
         undistort(np.zeros((480, 480), np.uint8), calibration)
 
 
-def test_too_few_images_is_an_error(tmp_path, capsys):
-    write_views(tmp_path / "few", VIEWS[:5])
+def test_too_few_images_is_an_error(calibrated, tmp_path, capsys):
+    root, _, _ = calibrated
+    (tmp_path / "few").mkdir()
+    for i in range(5):
+        shutil.copy(root / "images" / f"view_{i:02d}.png", tmp_path / "few")
     code, _, err = run("intrinsics", "--images", str(tmp_path / "few"), "--board", "9x6", "--square-mm", "20",
                        "--out", str(tmp_path / "c.json"), capsys=capsys)
     assert code == 1 and "only 5 of 5 images show the board; need at least 10" in err
@@ -336,13 +339,13 @@ def test_unreadable_files_are_errors(tmp_path, capsys):
 def test_board_writes_a_printable_board(tmp_path, capsys):
     from PIL import Image
 
-    code, out, _ = run("board", "--board", "9x6", "--square-mm", "20", "--dpi", "254", "--output",
+    code, out, _ = run("board", "--board", "9x6", "--square-mm", "20", "--dpi", "127", "--output",
                        str(tmp_path / "board.png"), capsys=capsys)
     assert code == 0 and "100 % scale" in out
     with Image.open(tmp_path / "board.png") as printed:
-        assert printed.size == (12 * 200, 9 * 200) and round(printed.info["dpi"][0]) == 254
+        assert printed.size == (12 * 100, 9 * 100) and round(printed.info["dpi"][0]) == 127
         pixels = np.asarray(printed)
-    assert (pixels == board_texture(9, 6, 25.0)).all()  # 254 dpi is 10 px/mm, the texture here 8 px/mm: 20 mm = 25 × 8 px
+    assert (pixels == board_texture(9, 6, 12.5)).all()  # 127 dpi is 5 px/mm, the texture here 8 px/mm: 20 mm = 12.5 × 8 px
 
 
 @pytest.mark.parametrize(("board", "message"), [
