@@ -357,3 +357,14 @@ def test_board_writes_a_printable_board(tmp_path, capsys):
 def test_bad_board_arguments_name_the_argument(tmp_path, capsys, board, message):
     code, _, err = run("intrinsics", "--images", str(tmp_path), "--square-mm", "20", *board, capsys=capsys)
     assert code == 1 and message in err, err
+
+
+def test_new_intrinsics_drop_the_old_holder_pose(calibrated, tmp_path, capsys):
+    root, _, _ = calibrated
+    out = tmp_path / "c.json"
+    out.write_text(json.dumps(_valid_document()))
+    code, stdout, _ = run("intrinsics", "--images", str(root / "images"), "--board", "9x6", "--square-mm", "20",
+                          "--out", str(out), capsys=capsys)
+    assert code == 0 and "dropped the old camera_to_holder_m" in stdout
+    data = json.loads(out.read_text())
+    assert "camera_to_holder_m" not in data and "holder" not in data and abs(data["intrinsics"]["fx_px"] - 604) < 6
