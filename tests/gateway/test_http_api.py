@@ -380,6 +380,28 @@ def test_a_second_camera_view_sees_the_container_from_another_side(client: TestC
     assert "view" in bad.text
 
 
+def test_the_camera_sends_its_pose_relative_to_the_container_it_shows(client: TestClient) -> None:
+    import json
+
+    import numpy as np
+    import pytest
+
+    from labpour.core.containers import get_container
+    from labpour.render import CameraPose, Intrinsics
+
+    reply = client.get("/camera", params={"target": "media_bottle"})
+    assert reply.status_code == 200
+    pose = CameraPose(np.array(json.loads(reply.headers["x-camera-pose"])))  # a rigid transform, or this raises
+    container = get_container(reply.headers["x-container"])
+    middle = np.array([0.0, 0.0, 0.5 * container.rim_height_m])
+    # The mount of cell.toml: 45° above the table, 0.30 m from the opening, aimed at the container's middle.
+    assert pose.elevation_deg(np.array(container.opening.centre)) == pytest.approx(45.0, abs=0.5)
+    assert np.linalg.norm(pose.position_m - np.array(container.opening.centre)) == pytest.approx(0.30, abs=1e-3)
+    fx, fy, cx, cy = (float(v) for v in reply.headers["x-intrinsics"].split(","))
+    uv, z = pose.project(middle[None], Intrinsics(fx, fy, cx, cy, 640, 480))
+    assert z[0] > 0 and np.allclose(uv[0], [cx, cy], atol=1.0)
+
+
 def test_urscript_language_subset(client: TestClient) -> None:
     script = """def check():
   global total = 0

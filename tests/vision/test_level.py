@@ -30,7 +30,9 @@ def client(tmp_path_factory) -> Iterator[TestClient]:
 @pytest.fixture(scope="module")
 def view():
     """The media bottle as the cell's camera sees it (45° above the table, 0.3 m from its opening)."""
-    return render_container_view(VESSEL, 400.0, seed=11, distance_m=0.3, elevation_deg=45.0, width=320, height=240, spp=4)
+    rim = get_container(VESSEL).rim_height_m
+    return render_container_view(VESSEL, 400.0, seed=11, distance_m=0.3, elevation_deg=45.0, width=320, height=240, spp=4,
+                                 look_at=(0.0, 0.0, 0.5 * rim))
 
 
 def png(rgb: np.ndarray) -> bytes:
@@ -62,9 +64,10 @@ def post(client: TestClient, view, pose, vessel: str | None = VESSEL, **extra):
 @pytest.mark.parametrize(("name", "volume", "seed", "elevation"), [
     ("Gibco_500mL", 300.0, 3, 40.0), ("Cell_Flask_160mL", 80.0, 5, 60.0), ("Tube_50mL", 20.0, 8, 50.0)])
 def test_the_pose_projects_the_catalogue_vessel_onto_its_rendered_silhouette(name, volume, seed, elevation):
-    r = render_container_view(name, volume, seed=seed, distance_m=0.15, elevation_deg=elevation, width=320, height=240,
-                              spp=1)
-    projected, in_view = silhouette(get_container(name), r.camera_pose, r.intrinsics)
+    container = get_container(name)
+    r = render_container_view(name, volume, seed=seed, distance_m=2.0 * container.outer_height_m, elevation_deg=elevation,
+                              width=320, height=240, spp=1, look_at=(0.0, 0.0, 0.5 * container.rim_height_m))
+    projected, in_view = silhouette(container, r.camera_pose, r.intrinsics)
     rendered = r.masks["vessel"]
     assert in_view == 1.0
     assert (projected & rendered).sum() / (projected | rendered).sum() > 0.9
@@ -89,7 +92,8 @@ def test_a_pose_reads_the_level_with_the_vessel_geometry(client, view):
     # The volume is the catalogue's volume below the fill height it reports.
     assert body["volume_ml"] == pytest.approx(container.interior_volume_ml(image["fill_height_mm"] / 1000), rel=1e-6)
     assert body["interval_low_ml"] <= body["volume_ml"] <= body["interval_high_ml"]
-    assert image["camera_elevation_deg"] == pytest.approx(45.0, abs=6.0)
+    middle = np.array([0.0, 0.0, 0.5 * container.fill_line_height_m])  # seen from the level's middle
+    assert image["camera_elevation_deg"] == pytest.approx(view.camera_pose.elevation_deg(middle), abs=1e-6)
     assert image["timings"]["level_ms"] > 0
 
 
@@ -101,7 +105,7 @@ def test_the_pose_travels_as_a_multipart_field_too(client, view):
     assert reply.json()["method"] == "geometry"
     bad = client.post("/estimate-volume", files={"image": ("view.png", png(view.rgb), "image/png")},
                       data={"vessel": VESSEL, "camera_pose": "[[1, 0, 0"})
-    assert problem(bad, 422)["field"] == "body.camera_pose"
+    assert problem(bad, 422)["errors"][0]["field"] == "body.camera_pose"
 
 
 def _scaled(pose: list[list[float]]) -> list[list[float]]:
@@ -124,20 +128,20 @@ def _nan(pose: list[list[float]]) -> list[list[float]]:
 ])
 def test_a_pose_that_is_not_a_rigid_transform_is_refused(client, view, label, make):
     body = problem(post(client, view, make(view.camera_pose.to_list())), 422)
-    assert body["field"].startswith("body.camera_pose"), (label, body)
+    assert body["errors"][0]["field"].startswith("body.camera_pose"), (label, body)
 
 
 def test_a_pose_needs_a_known_vessel(client, view):
-    assert problem(post(client, view, view.camera_pose.to_list(), vessel=None), 422)["field"] == "body.vessel"
+    assert problem(post(client, view, view.camera_pose.to_list(), vessel=None), 422)["errors"][0]["field"] == "body.vessel"
     unknown = problem(post(client, view, view.camera_pose.to_list(), vessel="Bucket_10L"), 422)
-    assert unknown["field"] == "body.vessel" and VESSEL in unknown["known_vessels"]
+    assert unknown["errors"][0]["field"] == "body.vessel" and VESSEL in unknown["known_vessels"]
 
 
 def test_a_pose_that_puts_the_vessel_behind_the_camera_is_refused(client, view):
     turned = np.array(view.camera_pose.camera_to_container)
     turned[:3, :3] = turned[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # a half turn about the camera's y axis
     body = problem(post(client, view, turned.tolist()), 422)
-    assert body["type"].endswith("vessel-out-of-view") and body["field"] == "body.camera_pose"
+    assert body["type"].endswith("vessel-out-of-view") and body["errors"][0]["field"] == "body.camera_pose"
 
 
 def test_a_view_from_straight_above_cannot_show_the_level(client, view):
@@ -156,10 +160,35 @@ def test_the_wrong_vessel_name_for_the_image_is_refused(client, view):
 
 def test_one_pose_per_image(client, view):
     pose = view.camera_pose.to_list()
-    assert problem(post(client, view, None, camera_poses=[pose, pose]), 422)["field"] == "body.camera_poses"
-    assert problem(post(client, view, pose, camera_poses=[pose]), 422)["field"] == "body.camera_poses"
+    assert problem(post(client, view, None, camera_poses=[pose, pose]), 422)["errors"][0]["field"] == "body.camera_poses"
+    assert problem(post(client, view, pose, camera_poses=[pose]), 422)["errors"][0]["field"] == "body.camera_poses"
 
 
 def test_camera_pose_round_trips_through_the_renderer_convention(view):
     pose = CameraPose(np.array(view.camera_pose.to_list()))
     assert np.allclose(pose.container_to_camera @ pose.camera_to_container, np.eye(4), atol=1e-9)
+
+
+def test_a_calibrated_cell_reads_the_level_without_a_pose_in_the_request(tmp_path, view):
+    from labpour.vision.calibration import SCHEMA_VERSION
+
+    i = view.intrinsics
+    calibration = {"version": SCHEMA_VERSION, "date": "2026-12-17T00:00:00Z", "images": ["a.png"], "rms_px": 0.1,
+                   "intrinsics": {"fx_px": i.fx, "fy_px": i.fy, "cx_px": i.cx, "cy_px": i.cy, "width_px": i.width,
+                                  "height_px": i.height, "distortion": [0.0, 0.0, 0.0, 0.0, 0.0]},
+                   # The vessel stands in the holder with its frame on the holder's.
+                   "camera_to_holder_m": view.camera_pose.to_list(), "holder": {"rms_px": 0.1}}
+    path = tmp_path / "camera_calibration.json"
+    path.write_text(json.dumps(calibration))
+    settings = VisionSettings(state_dir=tmp_path / "state", port=0, camera_calibration=path)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as calibrated:
+        reply = calibrated.post("/estimate-volume", files={"image": ("view.png", png(view.rgb), "image/png")},
+                                data={"vessel": VESSEL})
+        assert reply.status_code == 200, reply.text[:400]
+        assert reply.json()["method"] == "geometry"
+        pose_given = post(calibrated, view, view.camera_pose.to_list())
+        assert pose_given.json()["volume_ml"] == pytest.approx(reply.json()["volume_ml"], rel=1e-6)
+        half = cv2.resize(view.rgb, (view.rgb.shape[1], view.rgb.shape[0] // 2))
+        wrong = calibrated.post("/estimate-volume", files={"image": ("view.png", png(half), "image/png")},
+                                data={"vessel": VESSEL})
+        assert problem(wrong, 422)["errors"][0]["field"] == "body.image"

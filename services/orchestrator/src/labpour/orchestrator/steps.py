@@ -461,8 +461,9 @@ class StepHandlers:
             "low_confidence": estimate.low_confidence, "views": views, "twin_true_volume_ml": twin_truth})
 
     def _confident(self, estimate: Any) -> bool:
-        return (bool(estimate.vessel_found) and estimate.vessel_confidence >= self.settings.min_volume_confidence
-                and not estimate.low_confidence)
+        # A reading vision flags low_confidence is still used: its interval (so its weight in the belief) says how
+        # little it knows.
+        return bool(estimate.vessel_found) and estimate.vessel_confidence >= self.settings.min_volume_confidence
 
     async def _do_plan(self, run: RunRow, idx: int, step: Step, key: str) -> StepOutcome:
         a = self.resolve(run, step.args)

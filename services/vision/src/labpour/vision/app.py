@@ -212,6 +212,19 @@ def build_router() -> APIRouter:
         if intrinsics is not None:
             _check_intrinsics(intrinsics, images)
         intr = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy) if intrinsics else None
+        calibration = request.app.state.camera_calibration
+        if body.camera_pose is None and body.camera_poses is None and body.vessel is not None and calibration is not None:
+            from labpour.vision.calibration import undistort
+
+            try:
+                undistorted = [undistort(rgb, calibration) for rgb, _ in images]
+            except ValueError as exc:
+                raise ProblemError(422, f"{exc}; the calibration file is for {calibration.width}×{calibration.height} px",
+                                   field="body.image") from exc
+            images = [(image, decode_ms) for (image, _), (_, decode_ms) in zip(undistorted, images, strict=True)]
+            pinhole = undistorted[0][1]
+            intr = (pinhole.fx, pinhole.fy, pinhole.cx, pinhole.cy)
+            body = body.model_copy(update={"camera_pose": calibration.camera_to_holder.tolist()})
         if body.camera_pose is not None or body.camera_poses is not None:
             return await _estimate_geometry(request, body, images, intr, started)
         keep = body.return_masks or body.return_depth
@@ -319,7 +332,7 @@ async def _estimate_geometry(request: Request, body: EstimateVolumeRequest, imag
                 raise _no_vessel(i, seg)
             try:
                 est = await run_in_threadpool(level.estimate, rgb, container, CameraPose(np.asarray(matrix)), intrinsics,
-                                              seg.masks[0], seg.view_intrinsics)
+                                              seg)
             except ViewProblem as problem:
                 field = problem.field if problem.field != "body.camera_pose" else (
                     field_name if body.camera_pose is not None else f"body.camera_poses[{i}]")
@@ -366,6 +379,11 @@ def create_app(settings: VisionSettings | None = None) -> FastAPI:
         app.state.inference_lock = asyncio.Lock()
         app.state.estimator, app.state.estimator_error = None, "not loaded yet"
         app.state.level_estimator, app.state.level_error = None, "not loaded yet"
+        app.state.camera_calibration = None
+        if settings.camera_calibration is not None:  # a bad file stops the start: the cell would read wrong volumes
+            from labpour.vision.calibration import load_calibration
+
+            app.state.camera_calibration = load_calibration(settings.camera_calibration)
         try:
             from labpour.vision.level.estimator import LevelEstimator
 

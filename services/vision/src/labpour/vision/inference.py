@@ -48,6 +48,7 @@ class Estimate:
 @dataclass
 class Segmentation:
     masks: np.ndarray  # 3×H×W bool: vessel, liquid, opening, in the training view
+    probabilities: np.ndarray  # 3×H×W float32: the same masks before the threshold
     log_depths: np.ndarray  # 3×H×W
     found: bool
     confidence: float
@@ -172,7 +173,8 @@ class VolumeEstimator:
         found = structured and fraction >= MIN_VESSEL_FRACTION and confidence >= MIN_VESSEL_CONFIDENCE
         focal, cx, cy = training_intrinsics(self.input_hw)
         view_intrinsics = Intrinsics(focal, focal, cx, cy, self.input_hw[1], self.input_hw[0])
-        return Segmentation(masks=masks, log_depths=log_depths[0], found=found, confidence=confidence,
+        return Segmentation(masks=masks, probabilities=probs.astype(np.float32), log_depths=log_depths[0], found=found,
+                            confidence=confidence,
                             fraction=fraction, view_intrinsics=view_intrinsics, timings_ms=timings, started=t0)
 
     def estimate(self, rgb: np.ndarray, *, vessel_volume_ml: float | None = None,

@@ -23,3 +23,7 @@ class VisionSettings(ServiceSettings):
     models_dir: Path = Field(MODELS_DIR, description="Folder with the exported ONNX models and manifest.json.")
     backend: Literal["onnx", "torch"] = Field("onnx", description="onnx (ONNX Runtime) or torch (the fallback).")
     inference_threads: int = Field(2, ge=1, le=64, description="Threads per inference session.")
+    camera_calibration: Path | None = Field(
+        None, description="A real cell's camera calibration (python -m labpour.vision.calibration): a request that "
+                          "names the vessel but sends no camera pose is read with its intrinsics and camera_to_holder "
+                          "(the vessel standing in the flask holder), its image undistorted first.")

@@ -9,6 +9,10 @@ from 1.6 sizes, a flask from 2.2) at half the cost of the whole frame. Everythin
 from seed ``base_seed + i`` by :func:`labpour.render.render_container_view`. Sample ``i`` is held out (``split: test``) when
 ``(i // 12) % 10 == 0``.
 
+``--vessels``, ``--elevation-deg`` and ``--distance-m`` render a set for one cell's camera instead: its
+containers, from its mount (``make vision-data`` adds 300 views of the cell's media bottle and flask from
+40–50° at 0.25–0.35 m in ``var/vision/level-cell``).
+
 Each sample is three small files: ``NNNNNN.png`` (RGB), ``NNNNNN.npz`` (bit-packed ground-truth masks
 and float16 depths in metres) and ``NNNNNN.json`` (container, volume, fill height, intrinsics, camera
 pose and the render's metadata; written last, so its presence marks the sample complete). Resumable:
@@ -23,6 +27,7 @@ import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +51,18 @@ def is_test_index(index: int, n_containers: int) -> bool:
     return (index // n_containers) % TEST_EVERY == 0
 
 
-def plan_sample(index: int, base_seed: int, names: list[str] | None = None) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ViewRanges:
+    """Where the camera may be: elevation (degrees) and distance from the opening, either in container sizes
+    (the larger of height and width) or, for a mounted camera, in metres."""
+
+    elevation_deg: tuple[float, float] = ELEVATION_RANGE_DEG
+    distance_sizes: tuple[float, float] | None = DISTANCE_RANGE_SIZES
+    distance_m: tuple[float, float] | None = None
+
+
+def plan_sample(index: int, base_seed: int, names: list[str] | None = None,
+                views: ViewRanges = ViewRanges()) -> dict[str, Any]:
     """Container, volume and view of sample ``index``: a pure function of its arguments."""
     from labpour.core.containers import get_container
 
@@ -55,16 +71,16 @@ def plan_sample(index: int, base_seed: int, names: list[str] | None = None) -> d
     container = get_container(name)
     rng = np.random.default_rng([base_seed, index, 7])
     volume = round(float(rng.uniform(*FILL_RANGE)) * float(container.capacity_ml), 2)
-    log_lo, log_hi = (math.log(d) for d in DISTANCE_RANGE_SIZES)
     low, high = container.outer_bounding_box_m
     size = float(max(high[2] - low[2], high[0] - low[0], high[1] - low[1]))
+    scale, (near, far) = (size, views.distance_sizes) if views.distance_m is None else (1.0, views.distance_m)
     height = float(container.outer_height_m)
     look_at = [float(rng.normal(0.0, 0.05 * height)), float(rng.normal(0.0, 0.05 * height)),
                float(rng.uniform(0.35, 0.65) * container.rim_height_m)]
     return {"index": index, "vessel": name, "volume_ml": volume,
             "fill_height_m": float(container.fill_height_for_volume(volume)),
-            "seed": base_seed + index, "elevation_deg": float(rng.uniform(*ELEVATION_RANGE_DEG)),
-            "distance_m": float(math.exp(rng.uniform(log_lo, log_hi)) * size), "look_at": look_at,
+            "seed": base_seed + index, "elevation_deg": float(rng.uniform(*views.elevation_deg)),
+            "distance_m": float(math.exp(rng.uniform(math.log(near), math.log(far))) * scale), "look_at": look_at,
             "split": "test" if is_test_index(index, len(names)) else "train"}
 
 
@@ -129,12 +145,13 @@ def _render_one(args: tuple[str, dict[str, Any], int, int, int, float]) -> float
 
 
 def generate(out: Path, count: int, *, base_seed: int = 5000, width: int = 480, height: int = 360, spp: int = 4,
-             focal_px: float = CELL_FOCAL_PX, workers: int = 2, progress: bool = True) -> dict[str, Any]:
+             focal_px: float = CELL_FOCAL_PX, workers: int = 2, progress: bool = True, names: list[str] | None = None,
+             views: ViewRanges = ViewRanges()) -> dict[str, Any]:
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
-    names = container_names()
-    todo = [plan_sample(i, base_seed, names) for i in range(count)
+    names = names or container_names()
+    todo = [plan_sample(i, base_seed, names, views) for i in range(count)
             if not (out / f"{i:06d}.json").is_file()]
     started = time.perf_counter()
     with open(out / "generate.log", "a") as log, ProcessPoolExecutor(workers) as pool, \
@@ -156,18 +173,29 @@ def generate(out: Path, count: int, *, base_seed: int = 5000, width: int = 480, 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("var/vision/level"))
-    parser.add_argument("--count", type=int, default=600, help="total samples wanted (resumes up to this)")
+    parser.add_argument("--count", type=int, default=1200, help="total samples wanted (resumes up to this)")
     parser.add_argument("--seed", type=int, default=5000, help="base seed; sample i uses seed + i")
     parser.add_argument("--width", type=int, default=480)
     parser.add_argument("--height", type=int, default=360)
     parser.add_argument("--focal-px", type=float, default=CELL_FOCAL_PX, help="focal length in pixels (the D415's at 640×480)")
     parser.add_argument("--spp", type=int, default=4)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--vessels", default=None, help="comma-separated catalogue names (default: all, in turn)")
+    parser.add_argument("--elevation-deg", default=None, help="LOW,HIGH (default 30,70)")
+    parser.add_argument("--distance-m", default=None, help="LOW,HIGH in metres from the opening, as a mounted camera "
+                                                           "(default: 1.5-3.2 container sizes)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+
+    def pair(text: str | None, default: tuple[float, float] | None) -> tuple[float, float] | None:
+        return default if text is None else tuple(float(v) for v in text.split(","))  # type: ignore[return-value]
+
+    views = ViewRanges(elevation_deg=pair(args.elevation_deg, ELEVATION_RANGE_DEG) or ELEVATION_RANGE_DEG,
+                       distance_m=pair(args.distance_m, None))
+    names = args.vessels.split(",") if args.vessels else None
     print(json.dumps(generate(args.out, args.count, base_seed=args.seed, width=args.width, height=args.height,
                               spp=args.spp, focal_px=args.focal_px, workers=args.workers,
-                              progress=not args.no_progress)))
+                              progress=not args.no_progress, names=names, views=views)))
     return 0
 
 

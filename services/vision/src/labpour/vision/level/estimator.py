@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from labpour.render.camera import CameraPose, Intrinsics
+from labpour.vision.inference import Segmentation
 from labpour.vision.level import strips
 from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_and_interval
 
@@ -33,7 +34,6 @@ MAX_ELEVATION_DEG = 75.0
 TRAINED_ELEVATION_DEG = (30.0, 70.0)
 MIN_SILHOUETTE_IOU = 0.5
 MIN_IN_VIEW_FRACTION = 0.97
-MIN_PEAK_PROBABILITY = 0.5
 SILHOUETTE_RINGS = 24
 SILHOUETTE_ANGLES = 48
 
@@ -108,9 +108,7 @@ class LevelEstimator:
         options.inter_op_num_threads = 1
         self._session = ort.InferenceSession(str(Path(models_dir) / entry["file"]), options,
                                              providers=["CPUExecutionProvider"])
-        calibration = entry["interval_calibration"]
-        self.calibration = IntervalCalibration(scale=float(calibration["scale"]),
-                                               floor_rows=float(calibration["floor_rows"]))
+        self.calibration = IntervalCalibration(temperature=float(entry["interval_calibration"]["temperature"]))
         self.manifest_entry = entry
         self.version = str(entry.get("date", "unknown"))
         self._lock = threading.Lock()
@@ -148,25 +146,29 @@ class LevelEstimator:
         return elevation, iou
 
     def estimate(self, rgb: np.ndarray, container: Any, pose: CameraPose, intrinsics: Intrinsics,
-                 vessel_mask: np.ndarray | None = None, mask_intrinsics: Intrinsics | None = None) -> LevelEstimate:
+                 segmentation: Segmentation) -> LevelEstimate:
+        """Read the level; ``segmentation`` is the SDE's of the same image (its vessel mask checks the view, its
+        liquid probability is read along the wall)."""
         import time
 
         t0 = time.perf_counter()
-        elevation, iou = self.check_view(container, pose, intrinsics, vessel_mask, mask_intrinsics)
+        elevation, iou = self.check_view(container, pose, intrinsics, segmentation.masks[0], segmentation.view_intrinsics)
         t1 = time.perf_counter()
-        strip = strips.extract_strip(rgb, container, pose, intrinsics)
+        strip = strips.extract_strip(rgb, container, pose, intrinsics, segmentation.probabilities[1],
+                                     segmentation.view_intrinsics)
         t2 = time.perf_counter()
-        logits = self._session.run(None, {"strips": strip.values[None]})[0][0]
+        # The strip and its mirror image (the wall read right to left) are both read; their logits are averaged.
+        batch = np.ascontiguousarray(np.stack([strip.values, strip.values[:, :, ::-1]]))
+        logits = self._session.run(None, {"strips": batch})[0].mean(axis=0)
         t3 = time.perf_counter()
-        reading = read_rows(logits)
-        height, volume, low, high = volume_and_interval(container, reading, self.calibration)
+        reading = read_rows(logits, self.calibration.temperature)
+        height, volume, low, high = volume_and_interval(container, reading)
         warnings = []
         if not TRAINED_ELEVATION_DEG[0] <= elevation <= TRAINED_ELEVATION_DEG[1]:
             warnings.append(f"camera elevation {elevation:.0f}° is outside the {TRAINED_ELEVATION_DEG[0]:.0f}–"
                             f"{TRAINED_ELEVATION_DEG[1]:.0f}° the level reader was trained on")
-        if reading.peak_probability < MIN_PEAK_PROBABILITY:
-            warnings.append(f"the liquid line is ambiguous: only {reading.peak_probability:.2f} of the probability lies "
-                            f"near its most likely height")
+        if reading.ambiguous:
+            warnings.append(f"the liquid line is ambiguous: its 90 % interval spans {low:.0f}–{high:.0f} mL")
         return LevelEstimate(volume_ml=volume, interval_ml=(low, high), fill_height_m=height, elevation_deg=elevation,
                              low_confidence=bool(warnings), warnings=warnings, silhouette_iou=iou,
                              timings_ms={"check_ms": (t1 - t0) * 1e3, "strip_ms": (t2 - t1) * 1e3,

@@ -8,55 +8,75 @@ import numpy as np
 
 from labpour.vision.level.strips import ROWS, row_to_height
 
-WINDOW_ROWS = 4  # either side of the most likely row: the mean ignores far-off secondary peaks
-Z90 = 1.6448536269514722
+WINDOW_ROWS = 4  # either side of the most likely row: the estimate ignores far-off secondary peaks
+COVERAGE = 0.9
+AMBIGUOUS_INTERVAL_ROWS = 12.0  # a 90 % interval wider than this (a tenth of the height) is flagged
 
 
 @dataclass(frozen=True)
 class LevelReading:
-    row: float  # continuous row of the liquid line
-    row_sd: float  # spread of the distribution near its peak, rows
-    peak_probability: float  # mass within the window
+    row: float  # continuous row of the liquid line: the distribution's mean near its mode
+    interval_rows: tuple[float, float]  # central 90 % of the calibrated distribution
+    peak_probability: float  # calibrated mass within WINDOW_ROWS of the mode
+
+    @property
+    def ambiguous(self) -> bool:
+        return self.interval_rows[1] - self.interval_rows[0] > AMBIGUOUS_INTERVAL_ROWS
 
 
-def read_rows(logits: np.ndarray) -> LevelReading:
-    """The distribution's mean and spread near its mode, for one row-logit vector."""
-    logits = np.asarray(logits, dtype=np.float64)
-    p = np.exp(logits - logits.max())
-    p /= p.sum()
+def _softmax(logits: np.ndarray, temperature: float) -> np.ndarray:
+    z = np.asarray(logits, dtype=np.float64) / temperature
+    p = np.exp(z - z.max())
+    return p / p.sum()
+
+
+def _quantile_row(p: np.ndarray, q: float) -> float:
+    """Continuous row below which ``q`` of the mass lies (each row's mass spread over [row - 0.5, row + 0.5])."""
+    edges = np.concatenate([[0.0], np.cumsum(p)])
+    k = int(np.clip(np.searchsorted(edges, q, side="left") - 1, 0, len(p) - 1))
+    within = (q - edges[k]) / max(p[k], 1e-12)
+    return float(k - 0.5 + np.clip(within, 0.0, 1.0))
+
+
+def read_rows(logits: np.ndarray, temperature: float = 1.0) -> LevelReading:
+    """The level and its interval for one row-logit vector; ``temperature`` widens (> 1) the model's distribution."""
+    p = _softmax(logits, temperature)
     peak = int(np.argmax(p))
     lo, hi = max(0, peak - WINDOW_ROWS), min(ROWS, peak + WINDOW_ROWS + 1)
     rows = np.arange(lo, hi, dtype=np.float64)
     w = p[lo:hi]
     mass = float(w.sum())
     mean = float((rows * w).sum() / mass)
-    sd = float(np.sqrt(((rows - mean) ** 2 * w).sum() / mass))
-    return LevelReading(row=mean, row_sd=sd, peak_probability=mass)
+    tail = (1.0 - COVERAGE) / 2.0
+    low, high = _quantile_row(p, tail), _quantile_row(p, 1.0 - tail)
+    return LevelReading(row=mean, interval_rows=(min(low, mean), max(high, mean)), peak_probability=mass)
 
 
 @dataclass(frozen=True)
 class IntervalCalibration:
-    """Half-width of the 90 % interval in rows: ``scale × sqrt(row_sd² + floor²)`` (fitted on held-out renders)."""
+    """The softmax temperature at which the central 90 % of the distribution covers 90 % of held-out levels."""
 
-    scale: float
-    floor_rows: float = 0.5
-
-    def half_width_rows(self, reading: LevelReading) -> float:
-        return self.scale * float(np.hypot(reading.row_sd, self.floor_rows))
+    temperature: float
 
     @staticmethod
-    def fit(readings: list[LevelReading], true_rows: np.ndarray, floor_rows: float = 0.5,
-            coverage: float = 0.9) -> IntervalCalibration:
-        spread = np.hypot([r.row_sd for r in readings], floor_rows)
-        errors = np.abs(np.array([r.row for r in readings]) - np.asarray(true_rows))
-        return IntervalCalibration(scale=float(np.quantile(errors / spread, coverage)), floor_rows=floor_rows)
+    def fit(logits: np.ndarray, true_rows: np.ndarray, coverage: float = COVERAGE) -> IntervalCalibration:
+        def covered(t: float) -> float:
+            hits = []
+            for vector, row in zip(logits, true_rows, strict=True):
+                low, high = read_rows(vector, t).interval_rows
+                hits.append(low <= row <= high)
+            return float(np.mean(hits))
+
+        lo, hi = 0.05, 50.0  # coverage grows with the temperature: bisect on its logarithm
+        for _ in range(30):
+            mid = float(np.sqrt(lo * hi))
+            lo, hi = (mid, hi) if covered(mid) < coverage else (lo, mid)
+        return IntervalCalibration(temperature=float(np.sqrt(lo * hi)))
 
 
-def volume_and_interval(container: object, reading: LevelReading, calibration: IntervalCalibration
-                        ) -> tuple[float, float, float, float]:
+def volume_and_interval(container: object, reading: LevelReading) -> tuple[float, float, float, float]:
     """(fill height m, volume mL, interval low mL, interval high mL) for ``container``."""
-    half = calibration.half_width_rows(reading)
-    rows = np.clip(np.array([reading.row, reading.row - half, reading.row + half]), -0.5, ROWS - 0.5)
+    rows = np.clip(np.array([reading.row, *reading.interval_rows]), -0.5, ROWS - 0.5)
     heights = np.asarray(row_to_height(container, rows), dtype=np.float64)
     volumes = np.asarray(container.interior_volume_ml(heights), dtype=np.float64)  # type: ignore[attr-defined]
     return float(heights[0]), float(volumes[0]), float(volumes[1]), float(volumes[2])

@@ -1,12 +1,15 @@
 """The image resampled along a container's projected inner wall: one row per height, near and far wall.
 
 For height ``z_k`` (``ROWS`` heights from the container's inner bottom to its fill line) the inner
-cross-section (``Container.inner_stations``) is sampled at ``COLUMNS`` angles facing the camera (the
-near wall, seen through the wall itself) and at as many facing away (the far wall, seen across the
-container). Each point is projected with the camera pose and intrinsics and the image is read there
-(bilinear, after a blur matched to the sample spacing, so a far vessel and a near one give the same
-statistics). Below the liquid line the near wall shows the liquid behind it and the far wall is seen
-through the liquid's surface; above it both are seen through air: the level is where the rows change.
+cross-section (``Container.inner_stations``) is sampled at ``COLUMNS`` angles on the far wall, the side
+facing away from the camera. Each point is projected with the camera pose and intrinsics and the image
+is read there (bilinear, after a blur matched to the sample spacing, so a far vessel and a near one give
+the same statistics), and so is the SDE's liquid probability. The camera looks down into the container,
+so the line of sight to a far-wall point below the liquid line crosses the liquid's surface on its way
+(the pixel shows liquid, refracted), and to one above it stays in air: the level is the row where the
+strip changes, the liquid line on the far wall that one reads on a glass. (The near wall is no help: its
+line of sight meets the surface behind the wall up to D·tan(elevation) above the level, D the depth of
+the container along the view, so its change lies above the level by an amount that varies with the view.)
 
 The strip is what :class:`labpour.vision.level.model.LevelNet` reads; it depends only on the image, the
 catalogue geometry and the camera, so a container the model has not seen still gives a sensible strip.
@@ -25,7 +28,7 @@ from labpour.render.camera import CameraPose, Intrinsics
 ROWS = 128
 COLUMNS = 24
 HALF_SPAN_RAD = math.radians(70.0)  # of the wall seen on either side of the line towards the camera
-CHANNELS = 7  # near-wall RGB, far-wall RGB, inside-the-image flag
+CHANNELS = 5  # far-wall RGB, inside-the-image flag, the SDE's liquid probability
 MAX_BLUR_SIGMA_PX = 4.0
 
 
@@ -87,42 +90,44 @@ def wall_points(container: object, pose: CameraPose, heights_m: np.ndarray) -> t
     return out[0], out[1]
 
 
-def extract_strip(rgb: np.ndarray, container: object, pose: CameraPose, intrinsics: Intrinsics) -> Strip:
-    """The strip of ``rgb`` (H×W×3 uint8, taken with ``intrinsics``) for ``container`` seen from ``pose``."""
+def extract_strip(rgb: np.ndarray, container: object, pose: CameraPose, intrinsics: Intrinsics,
+                  liquid_probability: np.ndarray, probability_intrinsics: Intrinsics) -> Strip:
+    """The strip of ``rgb`` (H×W×3 uint8, taken with ``intrinsics``) for ``container`` seen from ``pose``.
+
+    ``liquid_probability`` is the SDE's liquid map of the same view, warped to ``probability_intrinsics``
+    (:meth:`labpour.vision.inference.VolumeEstimator.segment`): it is read at the same wall points.
+    """
     heights = row_heights(container)
-    near, far = wall_points(container, pose, heights)
-    uv_near, z_near = pose.project(near.reshape(-1, 3), intrinsics)
-    uv_far, z_far = pose.project(far.reshape(-1, 3), intrinsics)
-    uv_near = uv_near.reshape(ROWS, COLUMNS, 2)
-    spacing_rows = np.nanmedian(np.linalg.norm(np.diff(uv_near, axis=0), axis=-1))
-    spacing_cols = np.nanmedian(np.linalg.norm(np.diff(uv_near, axis=1), axis=-1))
+    _, far = wall_points(container, pose, heights)
+    uv, z = pose.project(far.reshape(-1, 3), intrinsics)
+    grid = uv.reshape(ROWS, COLUMNS, 2)
+    spacing_rows = np.nanmedian(np.linalg.norm(np.diff(grid, axis=0), axis=-1))
+    spacing_cols = np.nanmedian(np.linalg.norm(np.diff(grid, axis=1), axis=-1))
     spacing = float(np.nan_to_num(min(spacing_rows, spacing_cols), nan=1.0))
     sigma = min(MAX_BLUR_SIGMA_PX, 0.5 * spacing)
-    image = rgb.astype(np.float32) / 255.0
+    # A 3×3 median first: a path-traced (or a noisy sensor's) image has isolated bright and dark pixels that a
+    # blur would smear into the rows.
+    image = cv2.medianBlur(np.ascontiguousarray(rgb), 3).astype(np.float32) / 255.0
     if sigma > 0.5:
         image = cv2.GaussianBlur(image, (0, 0), sigmaX=sigma, sigmaY=sigma)
     height, width = rgb.shape[:2]
-    channels = []
-    inside_all = []
-    for uv, z in ((uv_near.reshape(-1, 2), z_near), (uv_far, z_far)):
-        uv = np.nan_to_num(uv, nan=-1e4)
-        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= width) & (uv[:, 1] >= 0) & (uv[:, 1] <= height)
-        # cv2.remap samples at pixel centres; our continuous coordinates put pixel i's centre at i + 0.5.
-        map_x = (uv[:, 0] - 0.5).astype(np.float32).reshape(ROWS, COLUMNS)
-        map_y = (uv[:, 1] - 0.5).astype(np.float32).reshape(ROWS, COLUMNS)
-        sampled = cv2.remap(image, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        inside = inside.reshape(ROWS, COLUMNS)
-        sampled[~inside] = 0.0
-        channels.append(sampled.transpose(2, 0, 1))
-        inside_all.append(inside)
-    values = np.concatenate(channels + [inside_all[0][None].astype(np.float32)], axis=0)
-    visible = np.concatenate([m.ravel() for m in inside_all])
-    for group in (slice(0, 3), slice(3, 6)):
-        block = values[group]
-        keep = inside_all[0 if group.start == 0 else 1]
-        if keep.any():
-            mean = block[:, keep].mean()
-            std = block[:, keep].std() + 1e-3
-            block[:, keep] = (block[:, keep] - mean) / std
+    uv = np.nan_to_num(uv, nan=-1e4)
+    inside = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= width) & (uv[:, 1] >= 0) & (uv[:, 1] <= height))
+    inside = inside.reshape(ROWS, COLUMNS)
+    # cv2.remap samples at pixel centres; our continuous coordinates put pixel i's centre at i + 0.5.
+    map_x = (uv[:, 0] - 0.5).astype(np.float32).reshape(ROWS, COLUMNS)
+    map_y = (uv[:, 1] - 0.5).astype(np.float32).reshape(ROWS, COLUMNS)
+    colour = cv2.remap(image, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    colour[~inside] = 0.0
+    colour = colour.transpose(2, 0, 1)
+    if inside.any():
+        mean, std = colour[:, inside].mean(), colour[:, inside].std() + 1e-3
+        colour[:, inside] = (colour[:, inside] - mean) / std
+    puv, _ = pose.project(far.reshape(-1, 3), probability_intrinsics)
+    puv = np.nan_to_num(puv, nan=-1e4).astype(np.float32) - 0.5
+    probability = cv2.remap(liquid_probability.astype(np.float32), puv[:, 0].reshape(ROWS, COLUMNS),
+                            puv[:, 1].reshape(ROWS, COLUMNS), interpolation=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    values = np.concatenate([colour, inside[None].astype(np.float32), probability[None]], axis=0)
     return Strip(values=values.astype(np.float32), heights_m=heights, row_spacing_px=spacing,
-                 visible_fraction=float(visible.mean()))
+                 visible_fraction=float(inside.mean()))

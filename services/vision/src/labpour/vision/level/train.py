@@ -29,7 +29,7 @@ from labpour.vision.level import data, strips
 from labpour.vision.level.model import LevelNet
 from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_and_interval
 
-STRIP_VERSION = 1
+STRIP_VERSION = 4
 TARGET_SIGMA_ROWS = 1.0
 ELEVATION_BANDS = ((30, 40), (40, 50), (50, 60), (60, 70))
 
@@ -60,14 +60,20 @@ def build_strips(folder: Path, split: str, cache: Path, copies: int, seed: int) 
     xs, rows, metas = [], [], []
     from tqdm import tqdm
 
+    from labpour.vision.inference import VolumeEstimator
+
+    sde = VolumeEstimator()
+
     for stem in tqdm(stems, desc=f"strips {split}", unit="sample"):
         rgb, meta = data.read_sample(stem)
         container = get_container(meta["vessel"])
         pose = CameraPose(np.array(meta["camera_to_container"]))
         intrinsics = Intrinsics(**meta["intrinsics"])
+        segmentation = sde.segment(rgb, (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy))
         for copy in range(copies):
             assumed = pose if copy == 0 else jittered_pose(pose, rng, 0.3, 0.001)
-            strip = strips.extract_strip(rgb, container, assumed, intrinsics)
+            strip = strips.extract_strip(rgb, container, assumed, intrinsics, segmentation.probabilities[1],
+                                         segmentation.view_intrinsics)
             xs.append(strip.values)
             rows.append(float(strips.height_to_row(container, meta["fill_height_m"])))
             metas.append({k: meta[k] for k in ("index", "vessel", "volume_ml", "fill_height_m", "elevation_deg",
@@ -96,9 +102,9 @@ def augment(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     flip = torch.rand(n, generator=generator) < 0.5
     x = torch.where(flip[:, None, None, None], x.flip(3), x)
     perm = torch.randperm(3, generator=generator)
-    x = torch.cat([x[:, perm], x[:, 3 + perm], x[:, 6:]], dim=1)
-    noise = torch.randn(x[:, :6].shape, generator=generator) * 0.15 * torch.rand(n, 1, 1, 1, generator=generator)
-    return torch.cat([x[:, :6] + noise * x[:, 6:7], x[:, 6:]], dim=1)
+    x = torch.cat([x[:, perm], x[:, 3:]], dim=1)
+    noise = torch.randn(x[:, :3].shape, generator=generator) * 0.15 * torch.rand(n, 1, 1, 1, generator=generator)
+    return torch.cat([x[:, :3] + noise * x[:, 3:4], x[:, 3:]], dim=1)  # the probability is left as the SDE gave it
 
 
 def train_one_epoch(model: nn.Module, x: np.ndarray, rows: np.ndarray, optimizer: torch.optim.Optimizer,
@@ -124,8 +130,11 @@ def train_one_epoch(model: nn.Module, x: np.ndarray, rows: np.ndarray, optimizer
 @torch.no_grad()
 def predict_logits(model: nn.Module, x: np.ndarray, batch_size: int = 256) -> np.ndarray:
     model.eval()
-    return np.concatenate([model(torch.from_numpy(x[i:i + batch_size].astype(np.float32))).numpy()
-                           for i in range(0, len(x), batch_size)])
+    out = []
+    for i in range(0, len(x), batch_size):
+        batch = torch.from_numpy(x[i:i + batch_size].astype(np.float32))
+        out.append(((model(batch) + model(batch.flip(3))) / 2).numpy())  # as served: the strip and its mirror
+    return np.concatenate(out)
 
 
 def evaluate(logits: np.ndarray, rows: np.ndarray, metas: list[dict[str, Any]],
@@ -133,31 +142,34 @@ def evaluate(logits: np.ndarray, rows: np.ndarray, metas: list[dict[str, Any]],
     """Height and volume errors on a split; with ``calibration``, the interval's coverage too."""
     from labpour.core.containers import get_container
 
-    readings = [read_rows(v) for v in logits]
     if calibration is None:
-        calibration = IntervalCalibration.fit(readings[0::2], rows[0::2])
+        calibration = IntervalCalibration.fit(logits[0::2], rows[0::2])
+    readings = [read_rows(v, calibration.temperature) for v in logits]
     records = []
     for reading, true_row, meta in zip(readings, rows, metas, strict=True):
         container = get_container(meta["vessel"])
-        height, volume, low, high = volume_and_interval(container, reading, calibration)
+        height, volume, low, high = volume_and_interval(container, reading)
         records.append({**meta, "row_error": reading.row - float(true_row),
                         "height_error_mm": (height - meta["fill_height_m"]) * 1e3,
                         "predicted_ml": volume, "low_ml": low, "high_ml": high,
                         "ape": abs(volume - meta["volume_ml"]) / meta["volume_ml"] * 100.0,
-                        "covered": low <= meta["volume_ml"] <= high})
+                        "covered": low <= meta["volume_ml"] <= high, "ambiguous": reading.ambiguous})
 
     def summary(subset: list[dict[str, Any]]) -> dict[str, Any]:
         if not subset:
             return {"n": 0}
         ape = np.array([r["ape"] for r in subset])
         err = np.array([r["height_error_mm"] for r in subset])
+        sharp = [r for r in subset if not r["ambiguous"]]
         return {"n": len(subset), "mape_pct": float(ape.mean()), "median_ape_pct": float(np.median(ape)),
                 "height_mae_mm": float(np.abs(err).mean()), "height_bias_mm": float(err.mean()),
-                "coverage_90": float(np.mean([r["covered"] for r in subset]))}
+                "coverage_90": float(np.mean([r["covered"] for r in subset])),
+                "not_flagged": len(sharp) / len(subset),
+                "mape_not_flagged_pct": float(np.mean([r["ape"] for r in sharp])) if sharp else None}
 
     result: dict[str, Any] = {"all": summary(records),
                               "coverage_check_half": summary(records[1::2])["coverage_90"],
-                              "calibration": {"scale": calibration.scale, "floor_rows": calibration.floor_rows}}
+                              "calibration": {"temperature": calibration.temperature}}
     result["by_vessel"] = {name: summary([r for r in records if r["vessel"] == name])
                            for name in sorted({r["vessel"] for r in records})}
     result["by_elevation"] = {f"{lo}-{hi}": summary([r for r in records if lo <= r["elevation_deg"] < hi])
@@ -195,20 +207,24 @@ def _plots(run: Path, history: list[dict[str, Any]], metrics: dict[str, Any]) ->
 def results_markdown(metrics: dict[str, Any], context: dict[str, Any]) -> str:
     lines = ["# Level reader: held-out renders", "",
              f"{context['date']} · commit {context['commit']} · {context['machine']} · data {context['data']}", "",
-             "| subset | n | MAPE % | median APE % | height MAE mm | height bias mm | 90 % interval coverage |",
-             "|---|---|---|---|---|---|---|"]
+             "| subset | n | MAPE % | median APE % | height MAE mm | height bias mm | 90 % interval coverage "
+             "| not flagged | MAPE of those % |",
+             "|---|---|---|---|---|---|---|---|---|"]
 
     def row(name: str, s: dict[str, Any]) -> str:
         if not s.get("n"):
-            return f"| {name} | 0 | | | | | |"
+            return f"| {name} | 0 | | | | | | | |"
+        sharp = f"{s['mape_not_flagged_pct']:.2f}" if s["mape_not_flagged_pct"] is not None else "–"
         return (f"| {name} | {s['n']} | {s['mape_pct']:.2f} | {s['median_ape_pct']:.2f} | {s['height_mae_mm']:.2f} "
-                f"| {s['height_bias_mm']:+.2f} | {s['coverage_90']:.2f} |")
+                f"| {s['height_bias_mm']:+.2f} | {s['coverage_90']:.2f} | {s['not_flagged']:.2f} | {sharp} |")
 
     lines.append(row("all", metrics["all"]))
     lines += [row(f"elevation {k}°", v) for k, v in metrics["by_elevation"].items()]
     lines += [row(k, v) for k, v in metrics["by_vessel"].items()]
-    lines += ["", f"Interval: calibrated on the even half of the held-out split (scale {metrics['calibration']['scale']:.3f}), "
-              f"coverage on the odd half {metrics['coverage_check_half']:.2f}.", ""]
+    lines += ["", "Interval: the central 90 % of the model's distribution at a softmax temperature "
+              f"({metrics['calibration']['temperature']:.3f}) fitted on the even half of the held-out split; coverage on "
+              f"the odd half {metrics['coverage_check_half']:.2f}. Flagged: a 90 % interval wider than a tenth of the "
+              "height (answered with `low_confidence`).", ""]
     return "\n".join(lines)
 
 
@@ -236,12 +252,15 @@ def export_onnx(model: nn.Module, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data", type=Path, default=Path("var/vision/level"))
+    parser.add_argument("--data", type=Path, nargs="+", default=[Path("var/vision/level"), Path("var/vision/level-cell")],
+                        help="sample folders (python -m labpour.vision.level.data); the first one's held-out split "
+                             "calibrates the interval, every folder's is reported")
     parser.add_argument("--out", type=Path, default=Path("var/vision/runs/level"))
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=2e-3)
-    parser.add_argument("--copies", type=int, default=2, help="strips per training sample (the first unjittered)")
+    parser.add_argument("--weight-decay", type=float, default=1e-3)
+    parser.add_argument("--copies", type=int, default=3, help="strips per training sample (the first unjittered)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--export", type=Path, default=None, help="models folder to write level.onnx and manifest into")
     args = parser.parse_args(argv)
@@ -249,12 +268,16 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(args.seed)
     run: Path = args.out
     run.mkdir(parents=True, exist_ok=True)
-    train_set = build_strips(args.data, "train", run, args.copies, args.seed)
-    test_set = build_strips(args.data, "test", run, 1, args.seed)
-    print(f"train strips {len(train_set['x'])}, held-out {len(test_set['x'])}", flush=True)
+    folders = [folder for folder in args.data if data.complete_stems(folder)]
+    parts = [build_strips(folder, "train", run, args.copies, args.seed) for folder in folders]
+    train_set = {"x": np.concatenate([p["x"] for p in parts]), "row": np.concatenate([p["row"] for p in parts])}
+    tests = {folder.name: build_strips(folder, "test", run, 1, args.seed) for folder in folders}
+    test_set = tests[folders[0].name]
+    held_out = ", ".join(f"{name} {len(part['x'])}" for name, part in tests.items())
+    print(f"train strips {len(train_set['x'])}, held-out {held_out}", flush=True)
 
     model = LevelNet()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     steps_per_epoch = math.ceil(len(train_set["x"]) / args.batch_size)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch,
                                                     pct_start=0.15)
@@ -284,11 +307,20 @@ def main(argv: list[str] | None = None) -> int:
         (run / "history.json").write_text(json.dumps(history, indent=1))
 
     metrics = evaluate(predict_logits(model, test_set["x"]), test_set["row"], test_set["metas"])
-    context = run_context(args.data)
-    (run / "metrics.json").write_text(json.dumps({k: v for k, v in metrics.items() if k != "records"} | context, indent=1))
-    (run / "results.md").write_text(results_markdown(metrics, context))
+    calibration = IntervalCalibration(metrics["calibration"]["temperature"])
+    context = run_context(folders[0])
+    report = results_markdown(metrics, context)
+    others = {}
+    for name, part in list(tests.items())[1:]:
+        others[name] = evaluate(predict_logits(model, part["x"]), part["row"], part["metas"], calibration)
+        report += "\n" + results_markdown(others[name], run_context(Path(name))).replace(
+            "# Level reader: held-out renders", f"## Held-out views of `{name}` (the interval as calibrated above)")
+    (run / "metrics.json").write_text(json.dumps({k: v for k, v in metrics.items() if k != "records"} | context
+                                                 | {"others": {k: {m: v for m, v in o.items() if m != "records"}
+                                                               for k, o in others.items()}}, indent=1))
+    (run / "results.md").write_text(report)
     _plots(run, history, metrics)
-    print(results_markdown(metrics, context))
+    print(report)
     if args.export is not None:
         export_onnx(model, args.export / "level.onnx")
         manifest_path = args.export / "manifest.json"
@@ -299,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                           "coverage_90")},
                              "coverage_check_half": metrics["coverage_check_half"], **context}
         manifest_path.write_text(json.dumps(manifest, indent=1))
+        (args.export / "level_results.md").write_text(report)
         print(f"exported {args.export / 'level.onnx'}")
     return 0
 
