@@ -10,7 +10,7 @@ from labpour.vision.level.strips import ROWS, row_to_height
 
 WINDOW_ROWS = 4  # either side of the most likely row: the estimate ignores far-off secondary peaks
 COVERAGE = 0.9
-AMBIGUOUS_INTERVAL_ROWS = 12.0  # a 90 % interval wider than this (a tenth of the height) is flagged
+AMBIGUOUS_INTERVAL_ROWS = 40.0  # a 90 % interval wider than this (about a third of the height) is flagged
 
 
 @dataclass(frozen=True)

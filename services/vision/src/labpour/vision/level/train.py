@@ -223,7 +223,7 @@ def results_markdown(metrics: dict[str, Any], context: dict[str, Any]) -> str:
     lines += [row(k, v) for k, v in metrics["by_vessel"].items()]
     lines += ["", "Interval: the central 90 % of the model's distribution at a softmax temperature "
               f"({metrics['calibration']['temperature']:.3f}) fitted on the even half of the held-out split; coverage on "
-              f"the odd half {metrics['coverage_check_half']:.2f}. Flagged: a 90 % interval wider than a tenth of the "
+              f"the odd half {metrics['coverage_check_half']:.2f}. Flagged: a 90 % interval wider than a third of the "
               "height (answered with `low_confidence`).", ""]
     return "\n".join(lines)
 
