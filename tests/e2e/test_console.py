@@ -19,7 +19,6 @@ import pytest
 from .browser import SCREENSHOTS, chromium_fixture, machine_note  # noqa: F401  (the fixture `chromium`)
 from .conftest import TERMINAL, Cell, start_stopped
 from .test_resilience import kill
-from .test_volume_disagreement import SETTING as DISAGREEMENT_SETTING
 from .test_workflows import assert_each_action_once
 
 TOKEN = "console-operator-token"
@@ -35,11 +34,10 @@ POLL_MS = 300_000  # a wait in the page: the twin at max runs change media in te
 
 @pytest.fixture
 def guarded_cell(cell: Cell) -> Iterator[Cell]:
-    """The live orchestrator restarted with an operator token, trusting the camera to 1 sd (as the
-    disagreement test does) so that a wrong bottle record stops the run for the operator."""
+    """The live orchestrator restarted with an operator token (the camera reads the media bottle to a few
+    tens of mL, so a wrong bottle record stops the run for the operator at the default 4 sd)."""
     env = cell.stack.extra_env.setdefault("orchestrator", {})
     kill(cell, "orchestrator")
-    env[DISAGREEMENT_SETTING] = "1.0"
     env[AUTH_SETTING] = TOKEN
     shared_timeout = env.get(TIMEOUT_SETTING)
     env[TIMEOUT_SETTING] = "30"
@@ -50,7 +48,6 @@ def guarded_cell(cell: Cell) -> Iterator[Cell]:
     finally:
         cell.reset()
         kill(cell, "orchestrator")
-        env.pop(DISAGREEMENT_SETTING)
         env.pop(AUTH_SETTING)
         if shared_timeout is None:
             env.pop(TIMEOUT_SETTING)
