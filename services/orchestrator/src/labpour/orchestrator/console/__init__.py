@@ -22,6 +22,7 @@ from typing import Any
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import FileResponse
 
+from labpour.core.app import problem_responses
 from labpour.core.clients import ServiceError
 from labpour.core.clients import gateway as gw
 from labpour.core.problems import ProblemError
@@ -44,7 +45,8 @@ def console_page() -> FileResponse:
                         headers={"Cache-Control": "no-cache"})
 
 
-@router.get("/console/static/{name}", response_class=FileResponse, summary="The console's script and style")
+@router.get("/console/static/{name}", response_class=FileResponse, summary="The console's script and style",
+            responses=problem_responses(404))
 def console_static(name: str) -> FileResponse:
     if name not in STATIC_FILES:
         raise ProblemError(404, f"No console file {name!r}", field="path.name")
@@ -56,7 +58,8 @@ def console_answers() -> dict[str, Any]:
     return {"answers": [a.as_json() for a in OPERATOR_ANSWERS]}
 
 
-@router.get("/console/cell", summary="The arm's state and safety status, from the robot gateway (read-only)")
+@router.get("/console/cell", summary="The arm's state and safety status, from the robot gateway (read-only)",
+            responses=problem_responses(503))
 async def console_cell(request: Request) -> dict[str, Any]:
     handlers = request.app.state.handlers
     try:
@@ -72,7 +75,8 @@ async def console_cell(request: Request) -> dict[str, Any]:
 IMAGE_NAME = re.compile(r"^(\d{3})-([\w.-]+)\.png$")
 
 
-@router.get("/console/runs/{run_id}/images", summary="The images a run recorded, by step (failed steps' included)")
+@router.get("/console/runs/{run_id}/images", summary="The images a run recorded, by step (failed steps' included)",
+            responses=problem_responses(404))
 def console_run_images(run_id: str, request: Request) -> dict[str, Any]:
     store, handlers = request.app.state.store, request.app.state.handlers
     with store.read() as session:
