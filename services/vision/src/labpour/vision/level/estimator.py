@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -91,7 +90,8 @@ def silhouette(container: Any, pose: CameraPose, intrinsics: Intrinsics) -> tupl
 
 
 class LevelEstimator:
-    """Loads ``level.onnx`` and its calibration from the models folder's manifest; thread-safe."""
+    """Loads ``level.onnx`` and its calibration from the models folder's manifest; thread-safe (an ONNX Runtime
+    session is)."""
 
     def __init__(self, models_dir: Path, threads: int = 2) -> None:
         import onnxruntime as ort
@@ -111,7 +111,6 @@ class LevelEstimator:
         self.calibration = IntervalCalibration(temperature=float(entry["interval_calibration"]["temperature"]))
         self.manifest_entry = entry
         self.version = str(entry.get("date", "unknown"))
-        self._lock = threading.Lock()
 
     def check_view(self, container: Any, pose: CameraPose, intrinsics: Intrinsics,
                    vessel_mask: np.ndarray | None = None, mask_intrinsics: Intrinsics | None = None

@@ -74,20 +74,15 @@ def _boundary_radius(angle: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.ndar
     return 0.5 * (lo + hi)
 
 
-def wall_points(container: object, pose: CameraPose, heights_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Near-wall and far-wall points, each len(heights) × COLUMNS × 3 in the container frame."""
+def far_wall_points(container: object, pose: CameraPose, heights_m: np.ndarray) -> np.ndarray:
+    """Points of the inner wall facing away from the camera, len(heights) × COLUMNS × 3 in the container frame."""
     cx, a, b, r = container.inner_stations.at(heights_m)  # type: ignore[attr-defined]
     camera = pose.position_m
-    towards = np.arctan2(camera[1] - 0.0, camera[0] - cx)  # per row: the horizontal direction to the camera
-    offsets = np.linspace(-HALF_SPAN_RAD, HALF_SPAN_RAD, COLUMNS)
-    out = []
-    for side in (0.0, math.pi):
-        angle = towards[:, None] + side + offsets[None, :]
-        radius = _boundary_radius(angle, a[:, None], b[:, None], r[:, None])
-        points = np.stack([cx[:, None] + radius * np.cos(angle), radius * np.sin(angle),
-                           np.broadcast_to(heights_m[:, None], angle.shape)], axis=-1)
-        out.append(points)
-    return out[0], out[1]
+    away = np.arctan2(-camera[1], cx - camera[0])  # per row: the horizontal direction from the camera, past the axis
+    angle = away[:, None] + np.linspace(-HALF_SPAN_RAD, HALF_SPAN_RAD, COLUMNS)[None, :]
+    radius = _boundary_radius(angle, a[:, None], b[:, None], r[:, None])
+    return np.stack([cx[:, None] + radius * np.cos(angle), radius * np.sin(angle),
+                     np.broadcast_to(heights_m[:, None], angle.shape)], axis=-1)
 
 
 def extract_strip(rgb: np.ndarray, container: object, pose: CameraPose, intrinsics: Intrinsics,
@@ -98,7 +93,7 @@ def extract_strip(rgb: np.ndarray, container: object, pose: CameraPose, intrinsi
     (:meth:`labpour.vision.inference.VolumeEstimator.segment`): it is read at the same wall points.
     """
     heights = row_heights(container)
-    _, far = wall_points(container, pose, heights)
+    far = far_wall_points(container, pose, heights)
     uv, z = pose.project(far.reshape(-1, 3), intrinsics)
     grid = uv.reshape(ROWS, COLUMNS, 2)
     spacing_rows = np.nanmedian(np.linalg.norm(np.diff(grid, axis=0), axis=-1))
