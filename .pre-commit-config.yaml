@@ -33,3 +33,21 @@ repos:
         language: system
         files: ^(libs/core|services/pour-planner)/src/
         pass_filenames: false
+      - id: mypy-gateway
+        name: mypy --strict services/robot-gateway/src
+        entry: .venv/bin/python -m mypy --strict services/robot-gateway/src
+        language: system
+        files: ^(libs/core|libs/render|services/robot-gateway)/src/
+        pass_filenames: false
+      - id: mypy-vision
+        name: mypy --strict services/vision/src
+        entry: .venv/bin/python -m mypy --strict services/vision/src
+        language: system
+        files: ^(libs/core|libs/render|services/vision)/src/
+        pass_filenames: false
+      - id: mypy-orchestrator
+        name: mypy --strict services/orchestrator/src
+        entry: .venv/bin/python -m mypy --strict services/orchestrator/src
+        language: system
+        files: ^(libs/core|services/orchestrator)/src/
+        pass_filenames: false
