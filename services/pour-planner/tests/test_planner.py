@@ -190,18 +190,14 @@ def test_the_planning_grid_predicts_what_the_rows_predict():
 
 
 def test_a_plan_is_evaluated_from_its_start_volume_to_the_last_bit_as_row_by_row():
-    # the grid's features come from the bases on its two axes, a single plan's from plain floats, and the refinement
-    # evaluates a start volume's section: all must be the numbers the row-by-row evaluation gives, or plans move
+    # the refinement evaluates a start volume's section and compares points a rounding apart: its numbers must be
+    # the ones the row-by-row evaluation gives, or plans move (the grid only picks where the refinement starts, and
+    # agrees with the rows to rounding: the test above)
     m = PairModel(make_slice(n=150, seed=2, noise=0.5))
     rng = np.random.default_rng(9)
-    start = 320.0
-    angles, holds = np.linspace(15.0, 95.0, 9), np.linspace(0.1, 1.9, 5)  # a little beyond the box: clipped ramps
-    grid = np.column_stack([np.full(45, start), np.repeat(angles, 5), np.tile(holds, 9)])
-    for surf in (m.poured, m.spill):
-        assert np.array_equal(surf.grid_features(start, angles, holds), surf.features(grid))
-        for a, h in zip(rng.uniform(15, 95, 20), rng.uniform(0.1, 1.9, 20), strict=True):
-            assert np.array_equal(surf.row_features(start, float(a), float(h)), surf.features([[start, a, h]]))
-    section = m.section(start)
-    for a, h in zip(rng.uniform(15, 95, 20), rng.uniform(0.1, 1.9, 20), strict=True):
-        recv, spill = m.predict(start, np.array([a]), np.array([h]))
-        assert section.at(float(a), float(h)) == (float(recv[0]), float(spill[0]))
+    for start in (320.0, float(m.box.low[0]), float(m.box.high[0])):
+        section = m.section(start)
+        # a little beyond the box too: clipped ramps and the static pour's table ends
+        for a, h in zip(rng.uniform(15, 95, 30), rng.uniform(0.1, 1.9, 30), strict=True):
+            recv, spill = m.predict(start, np.array([a]), np.array([h]))
+            assert section.at(float(a), float(h)) == (float(recv[0]), float(spill[0]))

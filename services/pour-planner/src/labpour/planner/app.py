@@ -10,30 +10,28 @@ from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, FastAPI, Request, Response
+from pydantic_core import to_json
 from threadpoolctl import threadpool_limits
 
 from labpour.core.app import create_app as create_service_app
 from labpour.core.containers import CONTAINERS, UnknownContainerError, get_container
 from labpour.core.contracts.planner import (
     DEFAULT_RECEIVER,
+    UR_CONTROLLER_RATE_HZ,
     ContainerEntry,
     ContainersResponse,
     CoveredRange,
-    CurvePoint,
     PlannablePair,
     PlanPourRequest,
     PlanPourResponse,
     PoolSummary,
-    PourTrajectory,
-    PourWaypoint,
-    PredictionInterval,
 )
 from labpour.core.problems import ProblemError
 from labpour.planner import __version__
 from labpour.planner.planner import Plan, Planner, PlanningError
 from labpour.planner.pool import Pool, shipped_pool_dir
 from labpour.planner.settings import PlannerSettings
-from labpour.planner.trajectory import GripGeometry, PourProfile, base_path, urscript_program
+from labpour.planner.trajectory import GripGeometry, PourFrame, PourProfile, urscript_program
 
 SERVICE_NAME = "pour-planner"
 
@@ -46,9 +44,11 @@ def grip_for(container: str) -> GripGeometry:
 
 
 MAX_CURVE_POINTS = 100
+FRAMES_KEPT = 256  # pour frames by (container, start pose): the default pose's, and recent ones a client names
 
 
-def received_curve(pool: Pool, row: int | None) -> tuple[list[CurvePoint], dict[str, float] | None]:
+def received_curve(pool: Pool, row: int | None) -> tuple[list[dict[str, float]], dict[str, float] | None]:
+    """(points of ``CurvePoint``, the pour's ``curve_pour``) of one pool row's received curve, as plain values."""
     curve = pool.curve(row) if row is not None else None
     if curve is None or row is None:
         return [], None
@@ -63,71 +63,83 @@ def received_curve(pool: Pool, row: int | None) -> tuple[list[CurvePoint], dict[
         "stop_angle_deg": float(r["stop_angle_deg"]),
         "hold_s": float(r["hold_s"]),
     }
-    return [CurvePoint(t_s=round(float(t[i]), 4), received_ml=round(float(v[i]), 3)) for i in keep], source
+    times, received = t[keep].tolist(), v[keep].tolist()
+    return [{"t_s": round(a, 4), "received_ml": round(b, 3)} for a, b in zip(times, received, strict=True)], source
 
 
-def build_response(
-    req: PlanPourRequest,
-    plan: Plan,
-    settings: PlannerSettings,
-    pool: Pool,
-    curves: dict[int | None, tuple[list[CurvePoint], dict[str, float] | None]] | None = None,
-) -> PlanPourResponse:
-    """``curves``: the received curves already built, by pool row (a pool pour's curve never changes)."""
-    pose = np.asarray(req.start_tcp_pose or settings.start_tcp_pose, dtype=np.float64)
-    profile = PourProfile(math.radians(plan.angular_speed_deg_s), math.radians(plan.stop_angle_deg), plan.hold_s)
-    direction = np.asarray(settings.pour_direction, dtype=np.float64)
-    path = base_path(
-        pose, grip_for(req.container), profile, profile.waypoint_times(math.radians(settings.waypoint_step_deg)), direction
-    )
-    waypoints = [
-        PourWaypoint(t_s=float(t), angle_deg=math.degrees(float(a)), tcp_pose=[float(v) for v in p])
-        for t, a, p in zip(path.t_s, path.angle_rad, path.tcp_poses, strict=True)
-    ]
-    trajectory = PourTrajectory(
-        start_tcp_pose=[float(v) for v in pose],
-        exit_point=path.exit_point.tolist(),
-        rotation_axis=path.rotation_axis.tolist(),
-        angular_speed_deg_s=plan.angular_speed_deg_s,
-        stop_angle_deg=plan.stop_angle_deg,
-        hold_s=plan.hold_s,
-        duration_s=profile.duration_s,
-        waypoints=waypoints,
-    )
-    if curves is None:
-        curve, curve_pour = received_curve(pool, plan.pool_row)
-    else:
-        if plan.pool_row not in curves:
-            curves[plan.pool_row] = received_curve(pool, plan.pool_row)
-        curve, curve_pour = curves[plan.pool_row]
-    curve_pour = dict(curve_pour) if curve_pour is not None else None
-    return PlanPourResponse(
-        container=req.container,
-        receiver=req.receiver,
-        method=req.method,
-        start_volume_ml=req.start_volume_ml,
-        target_volume_ml=req.target_volume_ml,
-        stop_angle_deg=plan.stop_angle_deg,
-        stop_time_s=plan.hold_s,
-        angular_speed_deg_s=plan.angular_speed_deg_s,
-        predicted_received_ml=plan.predicted_received_ml,
-        predicted_spill_ml=plan.predicted_spill_ml,
-        cost_ml=plan.cost_ml,
-        uncertainty=PredictionInterval(
-            received_low_ml=plan.received_low_ml,
-            received_high_ml=plan.received_high_ml,
-            std_ml=plan.std_ml,
-            neighbours=plan.neighbours,
-        ),
-        near_pool_edge=plan.near_edge,
-        warnings=plan.warnings,
-        trajectory=trajectory,
-        urscript=urscript_program(path),
-        pool_hash=pool.digest,
-        simulated_start_volume_ml=plan.simulated_start_ml,
-        received_curve=curve,
-        curve_pour=curve_pour,
-    )
+class PlanAnswers:
+    """Writes the answer to a plan: ``PlanPourResponse``'s fields, in its order, as plain values encoded once
+    (pydantic-core's JSON encoder, the one ``model_dump_json`` uses). Building the nested models of an answer
+    (its ~40 waypoints and 100 curve points each validated) took longer than the lookup itself; the values come
+    from the planner and the trajectory code, and the contract tests hold answers to the model. Kept between
+    plans: a pool row's received curve (a pool pour's curve never changes) and the pour frame of a container and
+    start pose."""
+
+    def __init__(self, settings: PlannerSettings, pool: Pool) -> None:
+        self.settings = settings
+        self.pool = pool
+        self.direction = np.asarray(settings.pour_direction, dtype=np.float64)
+        self.waypoint_step_rad = math.radians(settings.waypoint_step_deg)
+        self.curves: dict[int | None, tuple[list[dict[str, float]], dict[str, float] | None]] = {}
+        self.frame = functools.lru_cache(maxsize=FRAMES_KEPT)(self._frame)
+
+    def _frame(self, container: str, pose: tuple[float, ...]) -> PourFrame:
+        return PourFrame.of(np.array(pose, dtype=np.float64), grip_for(container), self.direction)
+
+    def curve(self, row: int | None) -> tuple[list[dict[str, float]], dict[str, float] | None]:
+        if row not in self.curves:
+            self.curves[row] = received_curve(self.pool, row)
+        return self.curves[row]
+
+    def body(self, req: PlanPourRequest, plan: Plan) -> dict[str, Any]:
+        pose = [float(v) for v in (req.start_tcp_pose or self.settings.start_tcp_pose)]
+        frame = self.frame(req.container, tuple(pose))
+        profile = PourProfile(math.radians(plan.angular_speed_deg_s), math.radians(plan.stop_angle_deg), plan.hold_s)
+        path = frame.path(profile, profile.waypoint_times(self.waypoint_step_rad))
+        times, angles, poses = path.t_s.tolist(), np.degrees(path.angle_rad).tolist(), path.tcp_poses.tolist()
+        curve, curve_pour = self.curve(plan.pool_row)
+        trajectory = {
+            "frame": "base",
+            "start_tcp_pose": pose,
+            "exit_point": path.exit_point.tolist(),
+            "rotation_axis": path.rotation_axis.tolist(),
+            "angular_speed_deg_s": plan.angular_speed_deg_s,
+            "stop_angle_deg": plan.stop_angle_deg,
+            "hold_s": plan.hold_s,
+            "duration_s": profile.duration_s,
+            "controller_rate_hz": UR_CONTROLLER_RATE_HZ,
+            "waypoints": [{"t_s": t, "angle_deg": a, "tcp_pose": p} for t, a, p in zip(times, angles, poses, strict=True)],
+        }
+        return {
+            "container": req.container,
+            "receiver": req.receiver,
+            "method": req.method,
+            "start_volume_ml": req.start_volume_ml,
+            "target_volume_ml": req.target_volume_ml,
+            "stop_angle_deg": plan.stop_angle_deg,
+            "stop_time_s": plan.hold_s,
+            "angular_speed_deg_s": plan.angular_speed_deg_s,
+            "predicted_received_ml": plan.predicted_received_ml,
+            "predicted_spill_ml": plan.predicted_spill_ml,
+            "cost_ml": plan.cost_ml,
+            "uncertainty": {
+                "received_low_ml": plan.received_low_ml,
+                "received_high_ml": plan.received_high_ml,
+                "std_ml": plan.std_ml,
+                "neighbours": plan.neighbours,
+            },
+            "near_pool_edge": plan.near_edge,
+            "warnings": plan.warnings,
+            "trajectory": trajectory,
+            "urscript": urscript_program(path),
+            "pool_hash": self.pool.digest,
+            "simulated_start_volume_ml": plan.simulated_start_ml,
+            "received_curve": curve,
+            "curve_pour": dict(curve_pour) if curve_pour is not None else None,
+        }
+
+    def json(self, req: PlanPourRequest, plan: Plan) -> bytes:
+        return to_json(self.body(req, plan))
 
 
 def _check_request(req: PlanPourRequest) -> None:
@@ -157,7 +169,6 @@ def create_app(settings: PlannerSettings | None = None) -> FastAPI:
     settings = settings or PlannerSettings()
     pool_dir = settings.pool_dir or shipped_pool_dir()
     holder: dict[str, object] = {}
-    curves: dict[int | None, tuple[list[CurvePoint], dict[str, float] | None]] = {}
     # One BLAS thread: a plan's products are small (the grid's largest is 193 x 512 by 512 x 33), and OpenBLAS's own
     # threads, on top of the server's, made that one take 16 ms instead of 0.13 ms on a busy two-core machine.
     threadpool_limits(1, user_api="blas")
@@ -166,6 +177,11 @@ def create_app(settings: PlannerSettings | None = None) -> FastAPI:
         if "planner" not in holder:
             holder["planner"] = Planner(Pool.load(pool_dir))
         return holder["planner"]  # type: ignore[return-value]
+
+    def answers() -> PlanAnswers:
+        if "answers" not in holder:
+            holder["answers"] = PlanAnswers(settings, planner().pool)
+        return holder["answers"]  # type: ignore[return-value]
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -179,7 +195,7 @@ def create_app(settings: PlannerSettings | None = None) -> FastAPI:
 
     # On the event loop, not in the threadpool: a plan is a few milliseconds of CPU that holds the GIL, and the two
     # hand-offs to a worker thread and back (the route and its response) cost a busy machine more than the plan.
-    # The response is encoded by pydantic, once (response_model documents it).
+    # The answer is written as plain values and encoded once (PlanAnswers); response_model documents it.
     @router.post("/plan-pour", response_model=PlanPourResponse, summary="Plan a pour (rotation about the exit point)")
     async def plan_pour(req: PlanPourRequest, request: Request) -> Response:
         _check_request(req)
@@ -190,7 +206,7 @@ def create_app(settings: PlannerSettings | None = None) -> FastAPI:
             extra: dict[str, Any] = {"valid": exc.valid} if exc.valid else {}
             raise ProblemError(422, exc.detail, field=exc.field, **extra) from None
         request.app.state.plans_total.labels(req.method).inc()
-        return Response(build_response(req, plan, settings, p.pool, curves).model_dump_json(), media_type="application/json")
+        return Response(answers().json(req, plan), media_type="application/json")
 
     @router.get("/containers", response_model=ContainersResponse, summary="What can be planned, and the covered ranges")
     def containers() -> ContainersResponse:

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from labpour.planner.pool import Pool, PoolSlice
 from labpour.planner.simplex import minimize_bounded
-from labpour.planner.surface import Box, MonotoneSurface, ResidualCorrection, StaticPour
+from labpour.planner.surface import KNOTS, Box, MonotoneSurface, ResidualCorrection, StaticPour
 
 FloatArray = NDArray[np.float64]
 SPILL_WEIGHT = 0.3
@@ -82,29 +82,29 @@ class PairModel:
         pouring = poured >= 10 * sl.particle_volume_ml
         self.min_spill_share = float((sl.spilled_ml[pouring] / poured[pouring]).min()) if pouring.any() else 0.0
         # The uncertainty comes from residuals of predictions that did not see the pour itself.
-        recv_fit, _ = self._corrected(x, surfaces + self.correction.leave_one_out())
+        loo = surfaces + self.correction.leave_one_out()
+        recv_fit, _ = self._corrected(x[:, 0], loo[:, 0], loo[:, 1])
         self.residual = sl.received_ml - recv_fit
         self.speed = float(np.median(sl.speed_deg_s))
-        # Fixed for the pair, kept for every plan: the planning grid and the correction's kernel factor in its holds,
-        # and the pool in the unit cube (for the neighbourhood).
+        # Fixed for the pair, kept for every plan: the planning grid, its hold basis and the correction's kernel
+        # factor in its holds, and the pool in the unit cube (for the neighbourhood).
+        self.static = static
         self.unit_inputs = self.box.unit(x)
         self.angle_axis = np.linspace(float(self.box.low[1]), float(self.box.high[1]), GRID_ANGLES)
         self.hold_axis = np.linspace(float(self.box.low[2]), float(self.box.high[2]), GRID_HOLDS)
         self.grid_angles, self.grid_holds = (g.ravel() for g in np.meshgrid(self.angle_axis, self.hold_axis, indexing="ij"))
-        self.grid_hold_weights = self.correction.hold_weights(self.hold_axis)
-        # One feature matrix serves both surfaces: the one with the hinges (the same quantiles of the pool's volume
-        # above the lip for both, kept or dropped by each one's cross-validation) has every column the other has.
-        self.wide = self.poured if self.poured.excess_knots.size >= self.spill.excess_knots.size else self.spill
-        self.columns = {name: surf.columns_within(self.wide) for name, surf in (("poured", self.poured), ("spill", self.spill))}
+        self.grid_level_weights = self.correction.level_weights(self.hold_axis)
+        # One angle basis serves both surfaces: the one with the hinges (the same quantiles of the pool's volume above
+        # the lip for both, kept or dropped by each one's cross-validation) has every function the other has.
+        self.basis = self.poured if self.poured.angle_terms() >= self.spill.angle_terms() else self.spill
+        self.angle_terms = self.basis.angle_terms()
+        self.columns = {name: surf.columns_within(self.basis) for name, surf in (("poured", self.poured), ("spill", self.spill))}
+        self.grid_hold_basis = self.basis.hold_basis(self.hold_axis)
 
-    def surfaces_of(self, wide_features: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(poured, spill) surfaces at rows whose features of the wide surface are given."""
-        out = []
-        for name, surf in (("poured", self.poured), ("spill", self.spill)):
-            cols = self.columns[name]
-            own = wide_features if len(cols) == wide_features.shape[1] else np.take(wide_features, cols, axis=1)
-            out.append(surf.of_features(own))
-        return out[0], out[1]
+    def forms_from(self, start: float) -> FloatArray:
+        """(2, angle terms, hold terms): the poured and spill surfaces from ``start`` as bilinear forms of the angle
+        and hold bases (``MonotoneSurface.from_start``)."""
+        return np.stack([surf.from_start(start, self.angle_terms) for surf in (self.poured, self.spill)])
 
     @property
     def plannable(self) -> bool:
@@ -116,17 +116,18 @@ class PairModel:
 
     def predict_rows(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(received, spilled) mL at rows of (start volume, stop angle, hold)."""
-        return self._corrected(x, self._surfaces(x) + self.correction(x))
+        corrected = self._surfaces(x) + self.correction(x)
+        return self._corrected(x[:, 0], corrected[:, 0], corrected[:, 1])
 
     def _surfaces(self, x: FloatArray) -> FloatArray:
         """(n, 2): the poured and spill surfaces at rows ``x``, uncorrected."""
         return np.column_stack([self.poured(x), self.spill(x)])
 
-    def _corrected(self, x: FloatArray, poured_spill: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(received, spilled) from corrected (poured, spill) columns, within what the start volume and the pair's
+    def _corrected(self, start: FloatArray | float, poured: FloatArray, spill: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(received, spilled) from corrected poured and spill volumes, within what the start volume and the pair's
         least spill share allow."""
-        poured = np.clip(poured_spill[:, 0], 0.0, x[:, 0])
-        spill = np.minimum(np.maximum(poured_spill[:, 1], self.min_spill_share * poured), poured)
+        poured = np.clip(poured, 0.0, start)
+        spill = np.minimum(np.maximum(spill, self.min_spill_share * poured), poured)
         return poured - spill, spill
 
     def predict(self, start: float, angle: FloatArray, hold: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -138,11 +139,13 @@ class PairModel:
         return StartSection(self, start)
 
     def planning_grid(self, start: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box."""
-        surfaces = np.column_stack(self.surfaces_of(self.wide.grid_features(start, self.angle_axis, self.hold_axis)))
-        x = np.column_stack([np.full(len(surfaces), start), self.grid_angles, self.grid_holds])
-        correction = self.correction.on_grid(start, self.angle_axis, self.hold_axis, self.grid_hold_weights)
-        recv, spill = self._corrected(x, surfaces + correction)
+        """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box: the
+        surfaces as the grid's angle basis × their forms from ``start`` × its hold basis, and the correction
+        (``ResidualCorrection.on_grid``)."""
+        by_angle = self.basis.angle_basis(start, self.angle_axis) @ self.forms_from(start)  # (surfaces, angles, holds)
+        surfaces = (by_angle @ self.grid_hold_basis.T).reshape(2, -1)
+        correction = self.correction.on_grid(start, self.angle_axis, self.hold_axis, self.grid_level_weights)
+        recv, spill = self._corrected(start, surfaces[0] + correction[:, 0], surfaces[1] + correction[:, 1])
         return self.grid_angles, self.grid_holds, recv, spill
 
     def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float, int]:
@@ -318,33 +321,54 @@ class PairModel:
 
 class StartSection:
     """A pair's prediction of single plans from one start volume, as ``PairModel.predict`` makes it, number for
-    number, without its arrays: the refinement evaluates about a hundred plans from the same start."""
+    number, without its arrays: the refinement evaluates about a hundred plans from the same start, and compares
+    points a rounding apart (a different last bit there takes it down another path), so each is the row-by-row
+    evaluation's arithmetic: the same products in the same order, the same matrix products. Fixed for the start:
+    the surfaces' start factors and the correction's onset (``ResidualCorrection.at_start``); per point the bases
+    are plain floats and the features three products of small arrays."""
 
     def __init__(self, model: PairModel, start: float) -> None:
         self.start = start
         self.min_spill_share = model.min_spill_share
         self.correction_at = model.correction.at_start(start)
-        self.features_at = model.wide.row_features_from(start)
-        width = len(model.columns["poured" if model.wide is model.poured else "spill"])
-        # (coefficients, scale, columns among the wide features or None for all of them) of each surface
+        basis = model.basis
+        _, self.angle_index, self.hold_index = basis.column_bases()
+        self.by_start = basis.start_factors_at(start)
+        self.excess_at, self.scale = model.static.at, basis.scale
+        self.knots = [float(k) for k in basis.excess_knots]
+        (_, self.angle_low, self.hold_low), (_, self.angle_span, self.hold_span) = (
+            [float(v) for v in basis.box.low],
+            [float(v) for v in basis.unit_span],
+        )
+        width = len(basis.column_bases()[0])
+        # (coefficients, scale, columns among the basis surface's features or None for all of them) of each surface
         self.surfaces = [
-            (surf.fitted_coef(), surf.scale, None if len(model.columns[name]) == width else model.columns[name])
-            for name, surf in (("poured", model.poured), ("spill", model.spill))
+            (surf.fitted_coef(), surf.scale, None if len(cols) == width else cols)
+            for surf, cols in ((model.poured, model.columns["poured"]), (model.spill, model.columns["spill"]))
         ]
 
     def at(self, angle: float, hold: float) -> tuple[float, float]:
-        """(received, spilled) mL of one plan: ``PairModel.surfaces_of``, the correction and
-        ``PairModel._corrected`` on one row, written out (the refinement's ~100 steps)."""
-        features = self.features_at(angle, hold)
-        correction = self.correction_at(angle, hold)[0]
+        """(received, spilled) mL of one plan: ``MonotoneSurface.features`` of the row, the surfaces, the correction
+        and ``PairModel._corrected``, written out."""
+        s = self.excess_at(self.start, angle) / self.scale
+        ra = _ramps_of(min(max((angle - self.angle_low) / self.angle_span, 0.0), 1.0))
+        angle_basis = np.array([1.0, s, *(s * r for r in ra), *ra, *(max(0.0, s - k) for k in self.knots)])
+        hold_basis = np.array([1.0, *_ramps_of(min(max((hold - self.hold_low) / self.hold_span, 0.0), 1.0))])
+        features = (self.by_start * angle_basis[self.angle_index]) * hold_basis[self.hold_index]
+        correction = self.correction_at(angle, hold)
         (poured_coef, poured_scale, poured_cols), (spill_coef, spill_scale, spill_cols) = self.surfaces
-        poured_features = features if poured_cols is None else np.take(features, poured_cols, axis=1)
-        spill_features = features if spill_cols is None else np.take(features, spill_cols, axis=1)
-        poured = float((poured_features @ poured_coef * poured_scale)[0]) + float(correction[0])
-        spill = float((spill_features @ spill_coef * spill_scale)[0]) + float(correction[1])
+        poured_features = features if poured_cols is None else features[poured_cols]
+        spill_features = features if spill_cols is None else features[spill_cols]
+        poured = float(poured_features @ poured_coef) * poured_scale + correction[0]
+        spill = float(spill_features @ spill_coef) * spill_scale + correction[1]
         poured = min(max(poured, 0.0), self.start)
         spill = min(max(spill, self.min_spill_share * poured), poured)
         return poured - spill, spill
+
+
+def _ramps_of(u: float) -> list[float]:
+    """The surface's ramps (``surface.KNOTS`` of them) of one value in the unit interval, in plain floats."""
+    return [min(max((u - j / KNOTS) * KNOTS, 0.0), 1.0) for j in range(KNOTS)]
 
 
 class Planner:

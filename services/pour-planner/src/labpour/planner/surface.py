@@ -9,6 +9,7 @@ is fitted the same way (a larger, longer or steeper pour never spills less, with
 
 from __future__ import annotations
 
+import bisect
 import functools
 import math
 from collections.abc import Callable
@@ -39,11 +40,6 @@ def _ramps(u: FloatArray, k: int = KNOTS) -> FloatArray:
     return np.column_stack([np.clip((u - j / k) * k, 0.0, 1.0) for j in range(k)])
 
 
-def _ramps_at(u: float, k: int = KNOTS) -> list[float]:
-    """``_ramps`` of one value, in plain floats."""
-    return [min(max((u - j / k) * k, 0.0), 1.0) for j in range(k)]
-
-
 @dataclass
 class Box:
     low: FloatArray  # (3,) start ml, angle deg, hold s
@@ -61,9 +57,22 @@ class StaticPour:
         self.angles = np.linspace(0.0, max(1.0, max_angle_deg), points)
         self.retained = np.array([c.retained_volume_ml(c.pour_start_tilt_rad + math.radians(a)) for a in self.angles])
         self.retained = np.minimum.accumulate(self.retained)  # numerically non-increasing
+        self._table = (self.angles.tolist(), self.retained.tolist())
 
     def __call__(self, start_ml: FloatArray, angle_deg: FloatArray) -> FloatArray:
         return np.asarray(np.maximum(0.0, start_ml - np.interp(angle_deg, self.angles, self.retained)))
+
+    def at(self, start_ml: float, angle_deg: float) -> float:
+        """``__call__`` at one point, in plain floats (``np.interp``'s interpolation, held at the table's ends)."""
+        angles, retained = self._table
+        if angle_deg <= angles[0]:
+            held = retained[0]
+        elif angle_deg >= angles[-1]:
+            held = retained[-1]
+        else:
+            j = bisect.bisect_right(angles, angle_deg) - 1
+            held = (retained[j + 1] - retained[j]) / (angles[j + 1] - angles[j]) * (angle_deg - angles[j]) + retained[j]
+        return max(0.0, start_ml - held)
 
     def onset_deg(self, start_ml: float) -> float:
         """The angle at which ``start_ml`` reaches the exit lip (interpolated in the table)."""
@@ -119,14 +128,14 @@ class MonotoneSurface:
         self.scale = scale_ml
         self.coef: FloatArray | None = None
         self.excess_knots: FloatArray = np.zeros(0)
-        self._span = np.where(box.high > box.low, box.high - box.low, 1.0)
+        self.unit_span = np.where(box.high > box.low, box.high - box.low, 1.0)  # of the covered box, 1 where it is flat
 
     def _unit(self, i: int, values: FloatArray) -> FloatArray:
         """Input ``i`` (0 start, 1 angle, 2 hold) in the unit interval of the covered box, clipped."""
-        return np.asarray(np.clip((np.asarray(values, dtype=np.float64) - self.box.low[i]) / self._span[i], 0.0, 1.0))
+        return np.asarray(np.clip((np.asarray(values, dtype=np.float64) - self.box.low[i]) / self.unit_span[i], 0.0, 1.0))
 
     def _unit_at(self, i: int, value: float) -> float:
-        return min(max((value - float(self.box.low[i])) / float(self._span[i]), 0.0), 1.0)
+        return min(max((value - float(self.box.low[i])) / float(self.unit_span[i]), 0.0), 1.0)
 
     def _start_factors(self, start_ml: FloatArray) -> FloatArray:
         n = len(start_ml)
@@ -149,43 +158,42 @@ class MonotoneSurface:
         # row-major, as a stack of columns is: the product with the coefficients then sums in the same order
         return np.ascontiguousarray(products * self._hold_basis(x[:, 2])[:, ih])
 
-    def grid_features(self, start_ml: float, angles: FloatArray, holds: FloatArray) -> FloatArray:
-        """``features`` of the grid ``angles`` × ``holds`` (ravelled, angle-major) from one start volume, from the
-        bases on the two axes: the same numbers, without evaluating every basis at every grid point."""
-        iv, ia, ih = _column_bases(self.excess_knots.size)
-        angles = np.asarray(angles, dtype=np.float64)
-        fv = self._start_factors(np.array([start_ml]))[0, iv]
-        by_angle = fv[None, :] * self._angle_basis(np.full(len(angles), start_ml), angles)[:, ia]
-        by_hold = self._hold_basis(np.asarray(holds, dtype=np.float64))[:, ih]
-        # row-major, as ``features`` is (see there)
-        return np.asarray(np.multiply(by_angle[:, None, :], by_hold[None, :, :], order="C").reshape(-1, len(iv)))
+    def angle_terms(self) -> int:
+        """How many functions of the angle basis (``_angle_basis``) this surface uses: the hinges come last, so a
+        surface without them uses the first ones of a surface with them."""
+        return _HINGE + self.excess_knots.size
 
-    def row_features(self, start_ml: float, angle_deg: float, hold_s: float) -> FloatArray:
-        """``features`` of one (start volume, angle, hold)."""
-        return self.row_features_from(start_ml)(angle_deg, hold_s)
+    def angle_basis(self, start_ml: float, angles_deg: FloatArray) -> FloatArray:
+        """(angles, ``angle_terms``) the angle basis at ``angles_deg`` from one start volume."""
+        angles = np.asarray(angles_deg, dtype=np.float64)
+        return self._angle_basis(np.full(len(angles), start_ml), angles)
 
-    def row_features_from(self, start_ml: float) -> Callable[[float, float], FloatArray]:
-        """``row_features`` at one start volume, whose factors it computes once: a plan's refinement evaluates about
-        a hundred (angle, hold) points, and numpy's cost per call would be most of their time, so the bases of a
-        point are plain floats and its features three products of small arrays."""
+    def hold_basis(self, holds_s: FloatArray) -> FloatArray:
+        """(holds, 1 + KNOTS) the hold basis at ``holds_s``."""
+        return self._hold_basis(np.asarray(holds_s, dtype=np.float64))
+
+    def from_start(self, start_ml: float, angle_terms: int) -> FloatArray:
+        """(``angle_terms``, 1 + KNOTS): the surface from one start volume as a bilinear form, value =
+        ``angle_basis @ M @ hold_basis`` (mL, the scale included). Every feature column is a start factor times an
+        angle basis function times a hold basis function, so from a fixed start the fitted sum over the columns
+        is a sum over (angle, hold) basis pairs; rows past this surface's own ``angle_terms`` are zero."""
         iv, ia, ih = _column_bases(self.excess_knots.size)
         by_start = self._start_factors(np.array([start_ml]))[0, iv]
-        knots = [float(k) for k in self.excess_knots]
-        table_angles, table_retained = self.static.angles, self.static.retained
-        low, span, scale = [float(v) for v in self.box.low], [float(v) for v in self._span], self.scale
+        form = np.zeros((angle_terms, 1 + KNOTS))
+        np.add.at(form, (ia, ih), self.fitted_coef() * by_start * self.scale)
+        return form
 
-        def features(angle_deg: float, hold_s: float) -> FloatArray:
-            s = max(0.0, start_ml - float(np.interp(angle_deg, table_angles, table_retained))) / scale
-            ra = _ramps_at(min(max((angle_deg - low[1]) / span[1], 0.0), 1.0))
-            ba = np.array([1.0, s, *(s * r for r in ra), *ra, *(max(0.0, s - k) for k in knots)])
-            bh = np.array([1.0, *_ramps_at(min(max((hold_s - low[2]) / span[2], 0.0), 1.0))])
-            return np.asarray(((by_start * ba[ia]) * bh[ih]).reshape(1, -1))
+    def column_bases(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+        """(start factor, angle basis, hold basis) index of every feature column (``_column_bases``)."""
+        return _column_bases(self.excess_knots.size)
 
-        return features
+    def start_factors_at(self, start_ml: float) -> FloatArray:
+        """The start factor of every feature column at one start volume."""
+        return np.asarray(self._start_factors(np.array([start_ml]))[0, self.column_bases()[0]])
 
     def columns_within(self, other: MonotoneSurface) -> NDArray[np.intp]:
         """Where this surface's feature columns are among ``other``'s, whose hinges must be this one's or, if this
-        one has none, any: the two then need one feature matrix between them."""
+        one has none, any: the two then need one feature vector between them."""
         if self.excess_knots.size and not np.array_equal(self.excess_knots, other.excess_knots):
             raise ValueError("the surfaces' hinges differ")
         wide = {c: i for i, c in enumerate(_column_triples(other.excess_knots.size))}
@@ -235,7 +243,7 @@ class MonotoneSurface:
         return self.coef
 
     def of_features(self, features: FloatArray) -> FloatArray:
-        """The surface at rows whose ``features`` (or ``grid_features``, ``row_features``) are given."""
+        """The surface at rows whose ``features`` are given."""
         return features @ self.fitted_coef() * self.scale
 
 
@@ -265,6 +273,16 @@ class ResidualCorrection:
         self._points_sq = (self.points * self.points).sum(1)
         self._points_t = self.points.T
         self.residuals = np.asarray(residuals, dtype=np.float64).reshape(len(self.points), -1)
+        # The pours grouped by hold time (the pool simulates a few holds): on a grid the kernel's factor in hold is
+        # then one per group, not one per pour. Kept in that order: coordinates, and residuals with a column of
+        # ones beside them (the weight sums come from the same product as the weighted residual sums).
+        holds = self.points[:, 2]
+        order = np.argsort(holds, kind="stable")
+        self._hold_levels, self._level_starts = np.unique(holds[order], return_index=True)
+        self._level_ends = np.append(self._level_starts[1:], len(order))
+        self._grouped_points = self.points[order]
+        self._grouped_residuals_ones = np.column_stack([self.residuals[order], np.ones(len(order))])
+        self._residuals_ones_t = np.ascontiguousarray(np.column_stack([self.residuals, np.ones(len(self.points))]).T)
 
     def _coordinates(self, x: FloatArray) -> FloatArray:
         past_onset = x[:, 1] - self.static.onset_degs(x[:, 0])
@@ -287,35 +305,56 @@ class ResidualCorrection:
         w = self._weights(x)
         return self._faded(w @ self.residuals, w.sum(axis=1))
 
-    def at_start(self, start: float) -> Callable[[float, float], FloatArray]:
-        """``__call__`` at single (angle, hold) points from one start volume, whose flow onset it looks up once;
-        ``_weights_at`` and ``_faded`` written out, their calls being a fifth of a point's cost."""
+    def at_start(self, start: float) -> Callable[[float, float], list[float]]:
+        """``__call__`` at single (angle, hold) points from one start volume, as plain
+        floats and number for number: the same products, the kernel's cross term the same matrix product, so the
+        same rounding (a plan's refinement compares points a rounding apart, and a different last bit there takes
+        another path). What it saves is numpy's array work per call: the flow onset is looked up once, the query's
+        coordinates and squared norm are plain floats, and the kernel's arrays are worked on in place."""
         onset = self.static.onset_deg(start)
-        widths, points_sq, points_t, residuals = self.widths, self._points_sq[None, :], self._points_t, self.residuals
+        w_start, w_angle, w_hold = (float(w) for w in self.widths)
+        q_start = start / w_start
+        points_sq, points_t, residuals = self._points_sq, self._points_t, self.residuals
+        fade = CORRECTION_FADE_WEIGHT
 
-        def correction(angle: float, hold: float) -> FloatArray:
-            q = np.array([[start, angle - onset, hold]]) / widths
-            w = np.exp(-0.5 * np.maximum((q * q).sum(1)[:, None] + points_sq - 2.0 * q @ points_t, 0.0))
-            return np.asarray(w @ residuals / (w.sum(axis=1) + CORRECTION_FADE_WEIGHT)[:, None])
+        def correction(angle: float, hold: float) -> list[float]:
+            q_angle, q_hold = (angle - onset) / w_angle, hold / w_hold
+            # (q * q).sum() of three, as numpy adds them; 2 q · p as the matrix product of the row 2 q
+            q_sq = (q_start * q_start + q_angle * q_angle) + q_hold * q_hold
+            w = np.add(points_sq, q_sq)
+            np.subtract(w, np.array([[2.0 * q_start, 2.0 * q_angle, 2.0 * q_hold]]) @ points_t, out=w[None, :])
+            np.maximum(w, 0.0, out=w)
+            np.multiply(w, -0.5, out=w)
+            np.exp(w, out=w)
+            totals = (w[None, :] @ residuals)[0].tolist()
+            weight = float(w.sum()) + fade
+            return [t / weight for t in totals]
 
         return correction
 
-    def hold_weights(self, holds: FloatArray) -> FloatArray:
-        """(holds, pours) the kernel's factor in hold time: ``on_grid`` takes it from a caller that keeps it for a
-        fixed set of holds (it depends on nothing else)."""
-        return np.asarray(
-            np.exp(-0.5 * (np.asarray(holds, dtype=np.float64)[:, None] / self.widths[2] - self.points[None, :, 2]) ** 2)
-        )
+    def level_weights(self, holds: FloatArray) -> FloatArray:
+        """(holds, hold groups) the kernel's factor in hold time: ``on_grid`` takes it from a caller that keeps it
+        for a fixed set of holds (it depends on nothing else)."""
+        return np.asarray(np.exp(-0.5 * (np.asarray(holds, dtype=np.float64)[:, None] / self.widths[2] - self._hold_levels) ** 2))
 
-    def on_grid(self, start: float, angles: FloatArray, holds: FloatArray, hold_weights: FloatArray | None = None) -> FloatArray:
-        """``__call__`` on the grid of ``angles`` × ``holds`` (ravelled, angle-major) from one start volume: the
-        kernel factorises by dimension there, so the grid costs two small products instead of a weight per pair."""
+    def on_grid(self, start: float, angles: FloatArray, holds: FloatArray, level_weights: FloatArray | None = None) -> FloatArray:
+        """``__call__`` on the grid of ``angles`` × ``holds`` (ravelled, angle-major) from one start volume. The
+        kernel factorises by dimension there, and its factor in hold is one per group of pours of one hold: the
+        weighted residual sums are the start × angle factors summed within each group, times the groups' hold
+        factors (two small products instead of one per grid point and pour)."""
         past_onset = (np.asarray(angles, dtype=np.float64) - self.static.onset_deg(start)) / self.widths[1]
-        w_start = np.exp(-0.5 * (start / self.widths[0] - self.points[:, 0]) ** 2)
-        w_angle = np.exp(-0.5 * (past_onset[:, None] - self.points[None, :, 1]) ** 2) * w_start
-        w_hold = self.hold_weights(holds) if hold_weights is None else hold_weights
-        totals = np.stack([((w_angle * r) @ w_hold.T).ravel() for r in self.residuals.T], axis=1)
-        return self._faded(totals, (w_angle @ w_hold.T).ravel())
+        pts = self._grouped_points
+        w_start = np.exp(-0.5 * (start / self.widths[0] - pts[:, 0]) ** 2)
+        w_angle = np.exp(-0.5 * (past_onset[:, None] - pts[None, :, 1]) ** 2)
+        weighted = w_start[:, None] * self._grouped_residuals_ones  # (pours, residual columns + 1)
+        by_group = np.empty((len(past_onset), weighted.shape[1], len(self._hold_levels)))
+        for g, (lo, hi) in enumerate(zip(self._level_starts.tolist(), self._level_ends.tolist(), strict=True)):
+            by_group[:, :, g] = w_angle[:, lo:hi] @ weighted[lo:hi]
+        w_hold = self.level_weights(holds) if level_weights is None else level_weights
+        sums = by_group @ w_hold.T  # (angles, residual columns + 1, holds)
+        k = self.residuals.shape[1]
+        corrected = sums[:, :k, :] / (sums[:, k:, :] + CORRECTION_FADE_WEIGHT)
+        return np.ascontiguousarray(corrected.transpose(0, 2, 1)).reshape(-1, k)
 
     def leave_one_out(self) -> FloatArray:
         """The correction at each simulated pour from the others alone (for honest residuals)."""

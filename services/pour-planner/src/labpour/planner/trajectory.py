@@ -97,6 +97,36 @@ def exit_point_in_base(start_tcp_pose: FloatArray, grip: GripGeometry, pour_dire
     return np.asarray(np.asarray(start_tcp_pose[:3], dtype=np.float64) + cor[0] * u + cor[1] * w)
 
 
+@dataclass(frozen=True)
+class PourFrame:
+    """What a pour's tool path takes from its start pose, grip and pour direction alone: the exit point, the
+    rotation axis, the tool's start orientation and its position from the exit point. The planner keeps one per
+    container and start pose (``PourFrame.of``): a plan only adds the angles over time."""
+
+    start_tcp_pose: FloatArray  # (6,)
+    exit_point: FloatArray  # (3,)
+    rotation_axis: FloatArray  # (3,)
+    start_rotation: Rotation
+    arm: FloatArray  # (3,) the tool centre point from the exit point at the start
+
+    @classmethod
+    def of(cls, start_tcp_pose: FloatArray, grip: GripGeometry, pour_direction_base: FloatArray) -> PourFrame:
+        pose = np.asarray(start_tcp_pose, dtype=np.float64)
+        _, _, axis = pouring_frame(pour_direction_base)
+        exit_point = exit_point_in_base(pose, grip, pour_direction_base)
+        return cls(pose, exit_point, axis, Rotation.from_rotvec(pose[3:6]), pose[:3] - exit_point)
+
+    def path(self, profile: PourProfile, times: FloatArray) -> BasePath:
+        """Tool poses at ``times``: the start pose rotated by θ(t) about the exit point's horizontal axis."""
+        theta = profile.angle(times)
+        turns = Rotation.from_rotvec(theta[:, None] * self.rotation_axis[None, :])
+        positions = self.exit_point + turns.apply(self.arm)
+        orientations = (turns * self.start_rotation).as_rotvec()
+        return BasePath(
+            np.asarray(times, dtype=np.float64), theta, np.hstack([positions, orientations]), self.exit_point, self.rotation_axis
+        )
+
+
 def base_path(
     start_tcp_pose: FloatArray,
     grip: GripGeometry,
@@ -105,14 +135,7 @@ def base_path(
     pour_direction_base: FloatArray = np.array([1.0, 0.0, 0.0]),
 ) -> BasePath:
     """Tool poses at ``times``: the start pose rotated by θ(t) about the exit point's horizontal axis."""
-    pose = np.asarray(start_tcp_pose, dtype=np.float64)
-    _, _, axis = pouring_frame(pour_direction_base)
-    exit_point = exit_point_in_base(pose, grip, pour_direction_base)
-    theta = profile.angle(times)
-    turns = Rotation.from_rotvec(theta[:, None] * axis[None, :])
-    positions = exit_point + turns.apply(pose[:3] - exit_point)
-    orientations = (turns * Rotation.from_rotvec(pose[3:6])).as_rotvec()
-    return BasePath(np.asarray(times, dtype=np.float64), theta, np.hstack([positions, orientations]), exit_point, axis)
+    return PourFrame.of(start_tcp_pose, grip, pour_direction_base).path(profile, times)
 
 
 def exit_point_drift(path: BasePath, start_tcp_pose: FloatArray) -> FloatArray:
