@@ -51,3 +51,35 @@ def test_same_answer_as_scipy_when_the_evaluations_run_out():
     ours = minimize_bounded(f, (10.0, 1.0), wide, 1e-3, 1e-4)
     assert len(calls) == 400
     assert ours == scipy_answer(f, (10.0, 1.0), wide, 1e-3, 1e-4)
+
+
+@pytest.mark.parametrize("name", FUNCTIONS)
+@pytest.mark.parametrize("x0", [(10.0, 1.0), (49.9, 1.79), (2.0, 0.2), (60.0, 3.0)])
+def test_an_estimate_within_its_margin_changes_nothing(name, x0):
+    # the estimate is off by up to the margin, differently at every point: the path, the answer and its value are
+    # still the function's own, the estimate deciding the comparisons it can and the function the rest
+    f = FUNCTIONS[name]
+    margin = 1e-6
+    exact_calls = []
+
+    def counted(a, h):
+        exact_calls.append((a, h))
+        return f(a, h)
+
+    def estimate(a, h):
+        return f(a, h) + margin * math.sin(1e4 * a + 1e3 * h)
+
+    want = scipy_answer(f, x0, BOUNDS, 1e-3, 1e-4)
+    assert minimize_bounded(counted, x0, BOUNDS, 1e-3, 1e-4, estimate=estimate, margin=margin) == want
+    assert len(exact_calls) < 40  # the estimate decided most comparisons
+
+
+def test_an_estimate_decides_near_ties_by_the_function():
+    # two points a rounding apart whose estimates are in the wrong order: the function's own order decides
+    f = FUNCTIONS["at the bound"]
+
+    def estimate(a, h):
+        return f(a, h) - 1e-7 * a  # lower the farther out: wrong for the order of points within 1e-7 of each other
+
+    want = scipy_answer(f, (10.0, 1.0), BOUNDS, 1e-3, 1e-4)
+    assert minimize_bounded(f, (10.0, 1.0), BOUNDS, 1e-3, 1e-4, estimate=estimate, margin=1e-4) == want

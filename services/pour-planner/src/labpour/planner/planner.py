@@ -21,6 +21,7 @@ from labpour.planner.surface import KNOTS, Box, MonotoneSurface, ResidualCorrect
 
 FloatArray = NDArray[np.float64]
 SPILL_WEIGHT = 0.3
+SPILL_PENALTY = 100.0  # mL of cost per mL of predicted spill above max_spill_ml, in the refinement
 NEIGHBOURS = 8
 EDGE_FRACTION = 0.05  # a request this close (fraction of the covered span) to a range end is "near the edge"
 GRID_ANGLES, GRID_HOLDS = 193, 33  # the planning grid over the covered angle/hold box, before refinement
@@ -100,11 +101,38 @@ class PairModel:
         self.angle_terms = self.basis.angle_terms()
         self.columns = {name: surf.columns_within(self.basis) for name, surf in (("poured", self.poured), ("spill", self.spill))}
         self.grid_hold_basis = self.basis.hold_basis(self.hold_axis)
+        self.grid_angle_ramps = self.basis.angle_basis(float(self.box.high[0]), self.angle_axis)[:, 2 + KNOTS : 2 + 2 * KNOTS]
+        # How far a section's estimate of the poured and spilled volume can be from its exact evaluation: each
+        # evaluates a surface as a sum of at most 64 terms, each no larger than its coefficient (every feature is a
+        # product of three factors of at most 1), with a few roundings per term and one per addition: 128 units in
+        # the last place of the coefficients' sum each, 256 for the two. The correction's bound is
+        # ResidualCorrection.estimate_error.
+        unit = 2.0**-52
+        surface_error = np.array([256 * unit * s.scale * float(np.abs(s.fitted_coef()).sum()) for s in (self.poured, self.spill)])
+        self.estimate_error = surface_error + self.correction.estimate_error(self.box)
+
+    def objective_margin(self, spill_limited: bool) -> float:
+        """A bound on how far a plan's cost from ``StartSection.estimate`` can be from the exact one: poured and
+        spilled volume each off by their bound, and through the clipping the spill by both, the received volume by
+        the poured one's and the spill's; a spill limit's penalty weighs the spill 100 times. Four times that."""
+        poured, spill = (float(e) for e in self.estimate_error)
+        spilled = poured + spill
+        received = poured + spilled
+        return 4.0 * (received + SPILL_WEIGHT * spilled + (SPILL_PENALTY * spilled if spill_limited else 0.0))
 
     def forms_from(self, start: float) -> FloatArray:
-        """(2, angle terms, hold terms): the poured and spill surfaces from ``start`` as bilinear forms of the angle
-        and hold bases (``MonotoneSurface.from_start``)."""
-        return np.stack([surf.from_start(start, self.angle_terms) for surf in (self.poured, self.spill)])
+        """(angle terms, 2 · hold terms): the poured and the spill surface from ``start`` as bilinear forms of the
+        angle and hold bases (``MonotoneSurface.from_start``), side by side."""
+        return np.hstack([surf.from_start(start, self.angle_terms) for surf in (self.poured, self.spill)])
+
+    def grid_angle_basis(self, start: float) -> FloatArray:
+        """(grid angles, angle terms) ``MonotoneSurface.angle_basis`` of the basis surface on the grid's angles; their
+        ramps are the pair's, the volume above the lip the start's."""
+        above = self.static(start, self.angle_axis) / self.basis.scale
+        ramps = self.grid_angle_ramps
+        return np.column_stack(
+            [np.ones(len(above)), above, above[:, None] * ramps, ramps, np.maximum(0.0, above[:, None] - self.basis.excess_knots)]
+        )
 
     @property
     def plannable(self) -> bool:
@@ -142,10 +170,11 @@ class PairModel:
         """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box: the
         surfaces as the grid's angle basis × their forms from ``start`` × its hold basis, and the correction
         (``ResidualCorrection.on_grid``)."""
-        by_angle = self.basis.angle_basis(start, self.angle_axis) @ self.forms_from(start)  # (surfaces, angles, holds)
-        surfaces = (by_angle @ self.grid_hold_basis.T).reshape(2, -1)
+        by_angle = self.grid_angle_basis(start) @ self.forms_from(start)  # (angles, surface × hold terms)
+        surfaces = (by_angle.reshape(2 * GRID_ANGLES, -1) @ self.grid_hold_basis.T).reshape(GRID_ANGLES, 2, GRID_HOLDS)
         correction = self.correction.on_grid(start, self.angle_axis, self.hold_axis, self.grid_level_weights)
-        recv, spill = self._corrected(start, surfaces[0] + correction[:, 0], surfaces[1] + correction[:, 1])
+        poured, spill = (surfaces[:, k, :].ravel() + correction[:, k] for k in (0, 1))
+        recv, spill = self._corrected(start, poured, spill)
         return self.grid_angles, self.grid_holds, recv, spill
 
     def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float, int]:
@@ -269,12 +298,27 @@ class PairModel:
 
         section = self.section(start)
 
-        def objective(angle: float, hold: float) -> float:
-            r, s = section.at(angle, hold)
-            pen = 0.0 if max_spill is None else max(0.0, s - max_spill) * 100.0
+        def cost(r: float, s: float) -> float:
+            pen = 0.0 if max_spill is None else max(0.0, s - max_spill) * SPILL_PENALTY
             return abs(r - target) + SPILL_WEIGHT * s + pen
 
-        (a1, h1), best_cost = minimize_bounded(objective, (a0, h0), ((a_lo, a_hi), (h_lo, h_hi)), xatol=1e-3, fatol=1e-4)
+        def objective(angle: float, hold: float) -> float:
+            return cost(*section.at(angle, hold))
+
+        def estimate(angle: float, hold: float) -> float:
+            return cost(*section.estimate(angle, hold))
+
+        # The refinement's path depends on its comparisons alone; the estimate decides those it can tell apart
+        # (nearly all) and the exact evaluation the rest, so the plan is the exact evaluation's.
+        (a1, h1), best_cost = minimize_bounded(
+            objective,
+            (a0, h0),
+            ((a_lo, a_hi), (h_lo, h_hi)),
+            xatol=1e-3,
+            fatol=1e-4,
+            estimate=estimate,
+            margin=self.objective_margin(max_spill is not None),
+        )
         if best_cost > objective(a0, h0):
             a1, h1 = a0, h0
         r1, s1 = section.at(a1, h1)
@@ -332,7 +376,9 @@ class StartSection:
         self.min_spill_share = model.min_spill_share
         self.correction_at = model.correction.at_start(start)
         basis = model.basis
-        _, self.angle_index, self.hold_index = basis.column_bases()
+        _, angle_index, hold_index = basis.column_bases()
+        # indices into ``bases``: the angle basis first, then the hold basis
+        self.angle_index, self.hold_index = angle_index, hold_index + model.angle_terms
         self.by_start = basis.start_factors_at(start)
         self.excess_at, self.scale = model.static.at, basis.scale
         self.knots = [float(k) for k in basis.excess_knots]
@@ -340,6 +386,12 @@ class StartSection:
             [float(v) for v in basis.box.low],
             [float(v) for v in basis.unit_span],
         )
+        self.correction_estimate = model.correction.estimate_at_start(start)
+        forms = model.forms_from(start)  # (angle terms, poured and spill × hold terms)
+        self.forms_by_hold = np.ascontiguousarray(
+            forms.reshape(forms.shape[0], 2, -1).transpose(2, 1, 0).reshape(forms.shape[1] // 2, -1)
+        )
+        self.angle_terms = model.angle_terms
         width = len(basis.column_bases()[0])
         # (coefficients, scale, columns among the basis surface's features or None for all of them) of each surface
         self.surfaces = [
@@ -347,28 +399,53 @@ class StartSection:
             for surf, cols in ((model.poured, model.columns["poured"]), (model.spill, model.columns["spill"]))
         ]
 
+    def bases(self, angle: float, hold: float) -> list[float]:
+        """The angle basis (``angle_terms`` functions) and the hold basis of one point, one after the other, in plain
+        floats: ``MonotoneSurface._angle_basis`` and ``_hold_basis`` of the row, the same operations (the clipping
+        written out: ``min(max(x, 0), 1)`` for every x, the sign of a zero included)."""
+        s = self.excess_at(self.start, angle) / self.scale
+        u = (angle - self.angle_low) / self.angle_span
+        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+        ra = [0.0 if (r := (u - o) * KNOTS) < 0.0 else (1.0 if r > 1.0 else r) for o in RAMP_OFFSETS]
+        u = (hold - self.hold_low) / self.hold_span
+        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+        rh = [0.0 if (r := (u - o) * KNOTS) < 0.0 else (1.0 if r > 1.0 else r) for o in RAMP_OFFSETS]
+        return [1.0, s, *[s * r for r in ra], *ra, *[d if (d := s - k) > 0.0 else 0.0 for k in self.knots], 1.0, *rh]
+
     def at(self, angle: float, hold: float) -> tuple[float, float]:
         """(received, spilled) mL of one plan: ``MonotoneSurface.features`` of the row, the surfaces, the correction
         and ``PairModel._corrected``, written out."""
-        s = self.excess_at(self.start, angle) / self.scale
-        ra = _ramps_of(min(max((angle - self.angle_low) / self.angle_span, 0.0), 1.0))
-        angle_basis = np.array([1.0, s, *(s * r for r in ra), *ra, *(max(0.0, s - k) for k in self.knots)])
-        hold_basis = np.array([1.0, *_ramps_of(min(max((hold - self.hold_low) / self.hold_span, 0.0), 1.0))])
-        features = (self.by_start * angle_basis[self.angle_index]) * hold_basis[self.hold_index]
+        bases = np.array(self.bases(angle, hold))
+        features = (self.by_start * bases[self.angle_index]) * bases[self.hold_index]
         correction = self.correction_at(angle, hold)
         (poured_coef, poured_scale, poured_cols), (spill_coef, spill_scale, spill_cols) = self.surfaces
         poured_features = features if poured_cols is None else features[poured_cols]
         spill_features = features if spill_cols is None else features[spill_cols]
         poured = float(poured_features @ poured_coef) * poured_scale + correction[0]
         spill = float(spill_features @ spill_coef) * spill_scale + correction[1]
-        poured = min(max(poured, 0.0), self.start)
-        spill = min(max(spill, self.min_spill_share * poured), poured)
+        return self._received_spilled(poured, spill)
+
+    def estimate(self, angle: float, hold: float) -> tuple[float, float]:
+        """``at`` within ``PairModel.estimate_error`` (of the poured and spilled volume), at half its cost: the
+        surfaces as their bilinear forms from the start between the point's angle and hold bases, and the
+        correction's ``estimate_at_start``."""
+        bases = np.array(self.bases(angle, hold))
+        n = self.angle_terms
+        by_angle = (bases[n:] @ self.forms_by_hold).reshape(2, n) @ bases[:n]
+        poured_surface, spill_surface = by_angle.tolist()
+        correction = self.correction_estimate(angle, hold)
+        return self._received_spilled(poured_surface + correction[0], spill_surface + correction[1])
+
+    def _received_spilled(self, poured: float, spill: float) -> tuple[float, float]:
+        """``PairModel._corrected`` of one point: ``min(max(...))`` written out."""
+        poured = 0.0 if poured < 0.0 else (self.start if self.start < poured else poured)
+        least = self.min_spill_share * poured
+        spill = least if least > spill else spill
+        spill = poured if poured < spill else spill
         return poured - spill, spill
 
 
-def _ramps_of(u: float) -> list[float]:
-    """The surface's ramps (``surface.KNOTS`` of them) of one value in the unit interval, in plain floats."""
-    return [min(max((u - j / KNOTS) * KNOTS, 0.0), 1.0) for j in range(KNOTS)]
+RAMP_OFFSETS = tuple(j / KNOTS for j in range(KNOTS))  # where each ramp of the unit interval starts (surface._ramps)
 
 
 class Planner:

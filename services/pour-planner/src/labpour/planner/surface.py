@@ -179,9 +179,9 @@ class MonotoneSurface:
         is a sum over (angle, hold) basis pairs; rows past this surface's own ``angle_terms`` are zero."""
         iv, ia, ih = _column_bases(self.excess_knots.size)
         by_start = self._start_factors(np.array([start_ml]))[0, iv]
-        form = np.zeros((angle_terms, 1 + KNOTS))
-        np.add.at(form, (ia, ih), self.fitted_coef() * by_start * self.scale)
-        return form
+        cell = ia * (1 + KNOTS) + ih
+        form = np.bincount(cell, weights=self.fitted_coef() * by_start * self.scale, minlength=angle_terms * (1 + KNOTS))
+        return form.reshape(angle_terms, 1 + KNOTS)
 
     def column_bases(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
         """(start factor, angle basis, hold basis) index of every feature column (``_column_bases``)."""
@@ -245,6 +245,32 @@ class MonotoneSurface:
     def of_features(self, features: FloatArray) -> FloatArray:
         """The surface at rows whose ``features`` are given."""
         return features @ self.fitted_coef() * self.scale
+
+
+ANCHOR_ROWS = 16  # rows of an evenly spaced axis between two exact evaluations of a Gaussian factor
+
+
+def gaussian_rows(axis: FloatArray, centres: FloatArray) -> FloatArray:
+    """(axis, centres) exp(-(axis - centre)² / 2). On an evenly spaced axis (step δ) every ANCHOR_ROWS-th row is
+    evaluated and the rows after it follow from exp(-(z + jδ)²/2) = exp(-z²/2) · exp(-zδ)^j · exp(-(jδ)²/2): two
+    exponentials per anchor and centre instead of one per row and centre, and j ≤ 15 products (a rounding each).
+    Where an anchor's factor underflows, the rows after it are below 1e-280 and taken as 0. Any other axis is
+    evaluated row by row."""
+    axis = np.asarray(axis, dtype=np.float64)
+    centres = np.asarray(centres, dtype=np.float64)
+    steps = np.diff(axis)
+    if len(axis) <= ANCHOR_ROWS or np.ptp(steps) > 1e-9 * abs(float(steps[0])):
+        return np.asarray(np.exp(-0.5 * (axis[:, None] - centres[None, :]) ** 2))
+    step = float(axis[-1] - axis[0]) / (len(axis) - 1)
+    z = axis[::ANCHOR_ROWS, None] - centres[None, :]
+    row = np.exp(-0.5 * z * z)
+    ratio = np.exp(-step * z)
+    offsets = np.exp(-0.5 * (step * np.arange(ANCHOR_ROWS)) ** 2)
+    rows = np.empty((len(z), ANCHOR_ROWS, len(centres)))
+    for j in range(ANCHOR_ROWS):
+        np.multiply(row, offsets[j], out=rows[:, j, :])
+        row *= ratio
+    return rows.reshape(-1, len(centres))[: len(axis)]
 
 
 class ResidualCorrection:
@@ -332,6 +358,46 @@ class ResidualCorrection:
 
         return correction
 
+    def estimate_at_start(self, start: float) -> Callable[[float, float], list[float]]:
+        """``at_start`` within ``estimate_error`` of it, cheaper: the kernel's exponent -|q - p|² / 2 with q = (start,
+        a, h) in kernel units is a · p_a + h · p_h + (-(p_a² + p_h² + (start - p_s)²) - (a² + h²)) / 2, one product of
+        (a, h, 1, -(a² + h²) / 2) with four rows per pour fixed for the start; then the exponential, and one product
+        with the residuals and a row of ones (their weighted sums and the weights' sum)."""
+        onset = self.static.onset_deg(start)
+        w_start, w_angle, w_hold = (float(w) for w in self.widths)
+        ps, pa, ph = self.points[:, 0], self.points[:, 1], self.points[:, 2]
+        exponent_rows = np.vstack([pa, ph, -0.5 * (pa * pa + ph * ph + (start / w_start - ps) ** 2), np.ones(len(pa))])
+        sums_of = self._residuals_ones_t
+        fade = CORRECTION_FADE_WEIGHT
+
+        def correction(angle: float, hold: float) -> list[float]:
+            q_angle, q_hold = (angle - onset) / w_angle, hold / w_hold
+            w = np.exp(np.array([q_angle, q_hold, 1.0, -0.5 * (q_angle * q_angle + q_hold * q_hold)]) @ exponent_rows)
+            *totals, weight = (sums_of @ w).tolist()
+            return [t / (weight + fade) for t in totals]
+
+        return correction
+
+    def estimate_error(self, box: Box) -> FloatArray:
+        """A bound, per residual column, on how far ``estimate_at_start`` and ``at_start`` can be apart for queries in
+        ``box``. Each computes the kernel's exponent from a few terms no larger than |q|² + |p|² together, rounded a
+        unit in the last place each (64 of them allowed for), so each weight is off by that and the exponential's
+        own rounding in relative terms, and the weighted mean of the residuals by twice that and the rounding of its
+        sums over the pours (a unit each), up to the largest residual; twice that for the two evaluations. Far from
+        tight (the two agree to about 1e-13 of the largest residual): it only decides when a comparison of two
+        estimates must look at the exact values."""
+        unit = 2.0**-52
+        # angles and onsets are both between 0 and the table's or the box's largest angle
+        largest_angle = max(abs(float(box.low[1])), abs(float(box.high[1])), float(self.static.angles[-1]))
+        q_sq = (
+            (float(box.high[0]) / self.widths[0]) ** 2
+            + (largest_angle / self.widths[1]) ** 2
+            + (float(box.high[2]) / self.widths[2]) ** 2
+        )
+        exponent_error = 64 * unit * (q_sq + float(self._points_sq.max()))
+        mean_error = 2 * (exponent_error + 4 * unit + len(self.points) * unit)
+        return np.asarray(2 * mean_error * np.abs(self.residuals).max(axis=0))
+
     def level_weights(self, holds: FloatArray) -> FloatArray:
         """(holds, hold groups) the kernel's factor in hold time: ``on_grid`` takes it from a caller that keeps it
         for a fixed set of holds (it depends on nothing else)."""
@@ -345,7 +411,7 @@ class ResidualCorrection:
         past_onset = (np.asarray(angles, dtype=np.float64) - self.static.onset_deg(start)) / self.widths[1]
         pts = self._grouped_points
         w_start = np.exp(-0.5 * (start / self.widths[0] - pts[:, 0]) ** 2)
-        w_angle = np.exp(-0.5 * (past_onset[:, None] - pts[None, :, 1]) ** 2)
+        w_angle = gaussian_rows(past_onset, pts[:, 1])
         weighted = w_start[:, None] * self._grouped_residuals_ones  # (pours, residual columns + 1)
         by_group = np.empty((len(past_onset), weighted.shape[1], len(self._hold_levels)))
         for g, (lo, hi) in enumerate(zip(self._level_starts.tolist(), self._level_ends.tolist(), strict=True)):
