@@ -177,10 +177,10 @@ class MonotoneSurface:
         ``angle_basis @ M @ hold_basis`` (mL, the scale included). Every feature column is a start factor times an
         angle basis function times a hold basis function, so from a fixed start the fitted sum over the columns
         is a sum over (angle, hold) basis pairs; rows past this surface's own ``angle_terms`` are zero."""
-        iv, ia, ih = _column_bases(self.excess_knots.size)
-        by_start = self._start_factors(np.array([start_ml]))[0, iv]
+        _, ia, ih = _column_bases(self.excess_knots.size)
         cell = ia * (1 + KNOTS) + ih
-        form = np.bincount(cell, weights=self.fitted_coef() * by_start * self.scale, minlength=angle_terms * (1 + KNOTS))
+        weights = self.fitted_coef() * self.start_factors_at(start_ml) * self.scale
+        form = np.bincount(cell, weights=weights, minlength=angle_terms * (1 + KNOTS))
         return form.reshape(angle_terms, 1 + KNOTS)
 
     def column_bases(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
@@ -188,8 +188,12 @@ class MonotoneSurface:
         return _column_bases(self.excess_knots.size)
 
     def start_factors_at(self, start_ml: float) -> FloatArray:
-        """The start factor of every feature column at one start volume."""
-        return np.asarray(self._start_factors(np.array([start_ml]))[0, self.column_bases()[0]])
+        """The start factor of every feature column at one start volume: ``_start_factors`` of one row, in plain
+        floats (the same operations, ``np.clip``'s ``min(max(x, 0), 1)`` written out)."""
+        u = (start_ml - float(self.box.low[0])) / float(self.unit_span[0])
+        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+        ramps = [0.0 if (r := (u - j / KNOTS) * KNOTS) < 0.0 else (1.0 if r > 1.0 else r) for j in range(KNOTS)]
+        return np.array([1.0, -1.0, *ramps])[self.column_bases()[0]]
 
     def columns_within(self, other: MonotoneSurface) -> NDArray[np.intp]:
         """Where this surface's feature columns are among ``other``'s, whose hinges must be this one's or, if this
@@ -263,13 +267,11 @@ def gaussian_rows(axis: FloatArray, centres: FloatArray) -> FloatArray:
         return np.asarray(np.exp(-0.5 * (axis[:, None] - centres[None, :]) ** 2))
     step = float(axis[-1] - axis[0]) / (len(axis) - 1)
     z = axis[::ANCHOR_ROWS, None] - centres[None, :]
-    row = np.exp(-0.5 * z * z)
-    ratio = np.exp(-step * z)
-    offsets = np.exp(-0.5 * (step * np.arange(ANCHOR_ROWS)) ** 2)
     rows = np.empty((len(z), ANCHOR_ROWS, len(centres)))
-    for j in range(ANCHOR_ROWS):
-        np.multiply(row, offsets[j], out=rows[:, j, :])
-        row *= ratio
+    rows[:, 0, :] = np.exp(-0.5 * z * z)
+    rows[:, 1:, :] = np.exp(-step * z)[:, None, :]
+    np.multiply.accumulate(rows, axis=1, out=rows)  # the anchor's value times the ratio's powers
+    rows *= np.exp(-0.5 * (step * np.arange(ANCHOR_ROWS)) ** 2)[None, :, None]
     return rows.reshape(-1, len(centres))[: len(axis)]
 
 
@@ -299,16 +301,25 @@ class ResidualCorrection:
         self._points_sq = (self.points * self.points).sum(1)
         self._points_t = self.points.T
         self.residuals = np.asarray(residuals, dtype=np.float64).reshape(len(self.points), -1)
-        # The pours grouped by hold time (the pool simulates a few holds): on a grid the kernel's factor in hold is
-        # then one per group, not one per pour. Kept in that order: coordinates, and residuals with a column of
-        # ones beside them (the weight sums come from the same product as the weighted residual sums).
-        holds = self.points[:, 2]
-        order = np.argsort(holds, kind="stable")
-        self._hold_levels, self._level_starts = np.unique(holds[order], return_index=True)
-        self._level_ends = np.append(self._level_starts[1:], len(order))
-        self._grouped_points = self.points[order]
-        self._grouped_residuals_ones = np.column_stack([self.residuals[order], np.ones(len(order))])
-        self._residuals_ones_t = np.ascontiguousarray(np.column_stack([self.residuals, np.ones(len(self.points))]).T)
+        # Residuals with a column of ones beside them: the weights' sum comes from the same product as the weighted
+        # residual sums.
+        residuals_ones = np.column_stack([self.residuals, np.ones(len(self.points))])
+        self._residuals_ones_t = np.ascontiguousarray(residuals_ones.T)
+        # The pours grouped by hold time (the pool simulates a few holds, a similar number of pours each): on a grid
+        # the kernel's factor in hold is then one per group, not one per pour. Each group is padded to the largest
+        # with pours of no weight, so that the groups' sums are one batch of products.
+        self._hold_levels, group = np.unique(self.points[:, 2], return_inverse=True)
+        width = int(np.bincount(group).max())
+        slot = np.zeros(len(group), dtype=np.intp)
+        for g in range(len(self._hold_levels)):
+            members = np.flatnonzero(group == g)
+            slot[members] = np.arange(len(members))
+        self._grouped_start = np.zeros((len(self._hold_levels), width))
+        self._grouped_angle = np.zeros((len(self._hold_levels), width))
+        self._grouped_values = np.zeros((len(self._hold_levels), width, residuals_ones.shape[1]))
+        self._grouped_start[group, slot] = self.points[:, 0]
+        self._grouped_angle[group, slot] = self.points[:, 1]
+        self._grouped_values[group, slot] = residuals_ones
 
     def _coordinates(self, x: FloatArray) -> FloatArray:
         past_onset = x[:, 1] - self.static.onset_degs(x[:, 0])
@@ -409,16 +420,15 @@ class ResidualCorrection:
         weighted residual sums are the start × angle factors summed within each group, times the groups' hold
         factors (two small products instead of one per grid point and pour)."""
         past_onset = (np.asarray(angles, dtype=np.float64) - self.static.onset_deg(start)) / self.widths[1]
-        pts = self._grouped_points
-        w_start = np.exp(-0.5 * (start / self.widths[0] - pts[:, 0]) ** 2)
-        w_angle = gaussian_rows(past_onset, pts[:, 1])
-        weighted = w_start[:, None] * self._grouped_residuals_ones  # (pours, residual columns + 1)
-        by_group = np.empty((len(past_onset), weighted.shape[1], len(self._hold_levels)))
-        for g, (lo, hi) in enumerate(zip(self._level_starts.tolist(), self._level_ends.tolist(), strict=True)):
-            by_group[:, :, g] = w_angle[:, lo:hi] @ weighted[lo:hi]
+        groups, width, columns = self._grouped_values.shape
+        w_start = np.exp(-0.5 * (start / self.widths[0] - self._grouped_start) ** 2)
+        weighted = w_start[:, :, None] * self._grouped_values  # (groups, width, residual columns + 1)
+        w_angle = gaussian_rows(past_onset, self._grouped_angle.ravel()).reshape(len(past_onset), groups, width)
+        by_group = np.matmul(w_angle.transpose(1, 0, 2), weighted)  # (groups, angles, residual columns + 1)
         w_hold = self.level_weights(holds) if level_weights is None else level_weights
-        sums = by_group @ w_hold.T  # (angles, residual columns + 1, holds)
-        k = self.residuals.shape[1]
+        by_group = by_group.transpose(1, 2, 0).reshape(-1, groups)  # (angles × (residual columns + 1), groups)
+        sums = (by_group @ w_hold.T).reshape(len(past_onset), columns, -1)  # (angles, residual columns + 1, holds)
+        k = columns - 1
         corrected = sums[:, :k, :] / (sums[:, k:, :] + CORRECTION_FADE_WEIGHT)
         return np.ascontiguousarray(corrected.transpose(0, 2, 1)).reshape(-1, k)
 
