@@ -298,15 +298,15 @@ class PairModel:
 
         section = self.section(start)
 
-        def cost(r: float, s: float) -> float:
+        def plan_cost(r: float, s: float) -> float:
             pen = 0.0 if max_spill is None else max(0.0, s - max_spill) * SPILL_PENALTY
             return abs(r - target) + SPILL_WEIGHT * s + pen
 
         def objective(angle: float, hold: float) -> float:
-            return cost(*section.at(angle, hold))
+            return plan_cost(*section.at(angle, hold))
 
         def estimate(angle: float, hold: float) -> float:
-            return cost(*section.estimate(angle, hold))
+            return plan_cost(*section.estimate(angle, hold))
 
         # The refinement's path depends on its comparisons alone; the estimate decides those it can tell apart
         # (nearly all) and the exact evaluation the rest, so the plan is the exact evaluation's.

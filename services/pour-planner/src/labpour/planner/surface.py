@@ -59,7 +59,7 @@ class StaticPour:
         self.retained = np.minimum.accumulate(self.retained)  # numerically non-increasing
         self._table = (self.angles.tolist(), self.retained.tolist())
 
-    def __call__(self, start_ml: FloatArray, angle_deg: FloatArray) -> FloatArray:
+    def __call__(self, start_ml: FloatArray | float, angle_deg: FloatArray) -> FloatArray:
         return np.asarray(np.maximum(0.0, start_ml - np.interp(angle_deg, self.angles, self.retained)))
 
     def at(self, start_ml: float, angle_deg: float) -> float:
@@ -180,7 +180,7 @@ class MonotoneSurface:
         _, ia, ih = _column_bases(self.excess_knots.size)
         cell = ia * (1 + KNOTS) + ih
         weights = self.fitted_coef() * self.start_factors_at(start_ml) * self.scale
-        form = np.bincount(cell, weights=weights, minlength=angle_terms * (1 + KNOTS))
+        form = np.bincount(cell, weights=weights, minlength=angle_terms * (1 + KNOTS)).astype(np.float64)
         return form.reshape(angle_terms, 1 + KNOTS)
 
     def column_bases(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
