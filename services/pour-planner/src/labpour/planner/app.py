@@ -63,8 +63,14 @@ def received_curve(pool: Pool, row: int | None) -> tuple[list[dict[str, float]],
         "stop_angle_deg": float(r["stop_angle_deg"]),
         "hold_s": float(r["hold_s"]),
     }
-    times, received = t[keep].tolist(), v[keep].tolist()
-    return [{"t_s": round(a, 4), "received_ml": round(b, 3)} for a, b in zip(times, received, strict=True)], source
+    times, received = _rounded(t[keep].tolist(), 4), _rounded(v[keep].tolist(), 3)
+    return [{"t_s": a, "received_ml": b} for a, b in zip(times, received, strict=True)], source
+
+
+def _rounded(values: list[float], digits: int) -> list[float]:
+    """``round(v, digits)`` of every value: "%.Nf" rounds to the same nearest decimal as ``round`` does, and reading it
+    back gives the same float; formatted in one string, at half the cost of a ``round`` each."""
+    return list(map(float, (f"%.{digits}f " * len(values) % tuple(values)).split()))
 
 
 class PlanAnswers:
