@@ -387,6 +387,7 @@ class StartSection:
             [float(v) for v in basis.unit_span],
         )
         self.correction_estimate = model.correction.estimate_at_start(start)
+        self._exact: dict[tuple[float, float], tuple[float, float]] = {}
         forms = model.forms_from(start)  # (angle terms, poured and spill × hold terms)
         self.forms_by_hold = np.ascontiguousarray(
             forms.reshape(forms.shape[0], 2, -1).transpose(2, 1, 0).reshape(forms.shape[1] // 2, -1)
@@ -414,7 +415,14 @@ class StartSection:
 
     def at(self, angle: float, hold: float) -> tuple[float, float]:
         """(received, spilled) mL of one plan: ``MonotoneSurface.features`` of the row, the surfaces, the correction
-        and ``PairModel._corrected``, written out."""
+        and ``PairModel._corrected``, written out. Kept by point: the refinement's last comparisons and its answer
+        look at the same points again."""
+        known = self._exact.get((angle, hold))
+        if known is None:
+            known = self._exact[(angle, hold)] = self._at(angle, hold)
+        return known
+
+    def _at(self, angle: float, hold: float) -> tuple[float, float]:
         bases = np.array(self.bases(angle, hold))
         features = (self.by_start * bases[self.angle_index]) * bases[self.hold_index]
         correction = self.correction_at(angle, hold)
@@ -429,11 +437,12 @@ class StartSection:
         """``at`` within ``PairModel.estimate_error`` (of the poured and spilled volume), at half its cost: the
         surfaces as their bilinear forms from the start between the point's angle and hold bases, and the
         correction's ``estimate_at_start``."""
-        bases = np.array(self.bases(angle, hold))
-        n = self.angle_terms
-        by_angle = (bases[n:] @ self.forms_by_hold).reshape(2, n) @ bases[:n]
-        poured_surface, spill_surface = by_angle.tolist()
-        correction = self.correction_estimate(angle, hold)
+        kernel = self.correction_estimate
+        # one array for the bases and the kernel's query
+        values = np.array([*self.bases(angle, hold), *kernel.query(angle, hold)])
+        n, m = self.angle_terms, self.angle_terms + 1 + KNOTS
+        poured_surface, spill_surface = ((values[n:m] @ self.forms_by_hold).reshape(2, n) @ values[:n]).tolist()
+        correction = kernel.of_query(values[m:])
         return self._received_spilled(poured_surface + correction[0], spill_surface + correction[1])
 
     def _received_spilled(self, poured: float, spill: float) -> tuple[float, float]:

@@ -251,6 +251,34 @@ class MonotoneSurface:
         return features @ self.fitted_coef() * self.scale
 
 
+@dataclass(frozen=True)
+class KernelEstimate:
+    """The residual correction at single (angle, hold) points from one start volume, within
+    ``ResidualCorrection.estimate_error`` of ``ResidualCorrection.at_start``: the kernel's exponent -|q - p|² / 2 with
+    q = (start, a, h) in kernel units is a · p_a + h · p_h + (-(p_a² + p_h² + (start - p_s)²) - (a² + h²)) / 2, one
+    product of ``query(a, h)`` = (a, h, 1, -(a² + h²) / 2) with ``exponent_rows`` (four per pour, fixed for the
+    start); then the exponential, and one product with ``sums_of`` (the residuals and a row of ones: their weighted
+    sums and the weights' sum)."""
+
+    onset_deg: float
+    angle_width: float
+    hold_width: float
+    exponent_rows: FloatArray  # (4, pours)
+    sums_of: FloatArray  # (residual columns + 1, pours)
+
+    def query(self, angle: float, hold: float) -> list[float]:
+        q_angle, q_hold = (angle - self.onset_deg) / self.angle_width, hold / self.hold_width
+        return [q_angle, q_hold, 1.0, -0.5 * (q_angle * q_angle + q_hold * q_hold)]
+
+    def of_query(self, query: FloatArray) -> list[float]:
+        """The correction (one value per residual column) at a point given by its ``query``."""
+        *totals, weight = (self.sums_of @ np.exp(query @ self.exponent_rows)).tolist()
+        return [t / (weight + CORRECTION_FADE_WEIGHT) for t in totals]
+
+    def __call__(self, angle: float, hold: float) -> list[float]:
+        return self.of_query(np.array(self.query(angle, hold)))
+
+
 ANCHOR_ROWS = 16  # rows of an evenly spaced axis between two exact evaluations of a Gaussian factor
 
 
@@ -369,25 +397,13 @@ class ResidualCorrection:
 
         return correction
 
-    def estimate_at_start(self, start: float) -> Callable[[float, float], list[float]]:
-        """``at_start`` within ``estimate_error`` of it, cheaper: the kernel's exponent -|q - p|² / 2 with q = (start,
-        a, h) in kernel units is a · p_a + h · p_h + (-(p_a² + p_h² + (start - p_s)²) - (a² + h²)) / 2, one product of
-        (a, h, 1, -(a² + h²) / 2) with four rows per pour fixed for the start; then the exponential, and one product
-        with the residuals and a row of ones (their weighted sums and the weights' sum)."""
-        onset = self.static.onset_deg(start)
-        w_start, w_angle, w_hold = (float(w) for w in self.widths)
+    def estimate_at_start(self, start: float) -> KernelEstimate:
+        """``at_start`` within ``estimate_error`` of it, cheaper (``KernelEstimate``)."""
         ps, pa, ph = self.points[:, 0], self.points[:, 1], self.points[:, 2]
-        exponent_rows = np.vstack([pa, ph, -0.5 * (pa * pa + ph * ph + (start / w_start - ps) ** 2), np.ones(len(pa))])
-        sums_of = self._residuals_ones_t
-        fade = CORRECTION_FADE_WEIGHT
-
-        def correction(angle: float, hold: float) -> list[float]:
-            q_angle, q_hold = (angle - onset) / w_angle, hold / w_hold
-            w = np.exp(np.array([q_angle, q_hold, 1.0, -0.5 * (q_angle * q_angle + q_hold * q_hold)]) @ exponent_rows)
-            *totals, weight = (sums_of @ w).tolist()
-            return [t / (weight + fade) for t in totals]
-
-        return correction
+        exponent_rows = np.vstack([pa, ph, -0.5 * (pa * pa + ph * ph + (start / self.widths[0] - ps) ** 2), np.ones(len(pa))])
+        return KernelEstimate(
+            self.static.onset_deg(start), float(self.widths[1]), float(self.widths[2]), exponent_rows, self._residuals_ones_t
+        )
 
     def estimate_error(self, box: Box) -> FloatArray:
         """A bound, per residual column, on how far ``estimate_at_start`` and ``at_start`` can be apart for queries in
