@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 
 from labpour.core.containers import CONTAINERS, get_container
+from labpour.core.contracts.planner import PlanPourResponse, PourTrajectory
 
 PROBLEM = "application/problem+json"
 
@@ -104,6 +106,24 @@ def test_start_pose_in_request_moves_the_trajectory(client, coverage):
     plan = client.post("/plan-pour", json=plan_body(coverage, start_tcp_pose=pose)).json()
     assert plan["trajectory"]["start_tcp_pose"] == pytest.approx(pose)
     assert plan["trajectory"]["waypoints"][0]["tcp_pose"] == pytest.approx(pose)
+
+
+@pytest.mark.parametrize(
+    "over",
+    [{}, {"method": "lookup"}, {"max_spill_ml": 3.0}, {"start_tcp_pose": [0.3, 0.1, 0.25, 0.1, 3.0, 0.05]}],
+    ids=["surface", "lookup", "spill limit", "start pose"],
+)
+def test_answer_is_the_documented_response_model(client, coverage, over):
+    # the service writes its answers as plain values (the nested models cost more than a lookup): each must still be
+    # the response model it documents, field for field and in order
+    resp = client.post("/plan-pour", json=plan_body(coverage, **over))
+    assert resp.status_code == 200, resp.text
+    assert resp.headers["content-type"] == "application/json"
+    body = resp.json()
+    model = PlanPourResponse.model_validate(body)
+    assert json.loads(model.model_dump_json()) == body
+    assert list(body) == list(PlanPourResponse.model_fields)
+    assert list(body["trajectory"]) == list(PourTrajectory.model_fields)
 
 
 def test_plan_near_the_pool_edge_says_so(client, coverage):
