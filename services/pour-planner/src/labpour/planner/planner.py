@@ -17,10 +17,11 @@ from numpy.typing import NDArray
 
 from labpour.planner.pool import Pool, PoolSlice
 from labpour.planner.simplex import minimize_bounded
-from labpour.planner.surface import Box, MonotoneSurface, ResidualCorrection, StaticPour
+from labpour.planner.surface import KNOTS, Box, MonotoneSurface, ResidualCorrection, StaticPour
 
 FloatArray = NDArray[np.float64]
 SPILL_WEIGHT = 0.3
+SPILL_PENALTY = 100.0  # mL of cost per mL of predicted spill above max_spill_ml, in the refinement
 NEIGHBOURS = 8
 EDGE_FRACTION = 0.05  # a request this close (fraction of the covered span) to a range end is "near the edge"
 GRID_ANGLES, GRID_HOLDS = 193, 33  # the planning grid over the covered angle/hold box, before refinement
@@ -82,29 +83,56 @@ class PairModel:
         pouring = poured >= 10 * sl.particle_volume_ml
         self.min_spill_share = float((sl.spilled_ml[pouring] / poured[pouring]).min()) if pouring.any() else 0.0
         # The uncertainty comes from residuals of predictions that did not see the pour itself.
-        recv_fit, _ = self._corrected(x, surfaces + self.correction.leave_one_out())
+        loo = surfaces + self.correction.leave_one_out()
+        recv_fit, _ = self._corrected(x[:, 0], loo[:, 0], loo[:, 1])
         self.residual = sl.received_ml - recv_fit
         self.speed = float(np.median(sl.speed_deg_s))
-        # Fixed for the pair, kept for every plan: the planning grid and the correction's kernel factor in its holds,
-        # and the pool in the unit cube (for the neighbourhood).
+        # Fixed for the pair, kept for every plan: the planning grid, its hold basis and the correction's kernel
+        # factor in its holds, and the pool in the unit cube (for the neighbourhood).
+        self.static = static
         self.unit_inputs = self.box.unit(x)
         self.angle_axis = np.linspace(float(self.box.low[1]), float(self.box.high[1]), GRID_ANGLES)
         self.hold_axis = np.linspace(float(self.box.low[2]), float(self.box.high[2]), GRID_HOLDS)
         self.grid_angles, self.grid_holds = (g.ravel() for g in np.meshgrid(self.angle_axis, self.hold_axis, indexing="ij"))
-        self.grid_hold_weights = self.correction.hold_weights(self.hold_axis)
-        # One feature matrix serves both surfaces: the one with the hinges (the same quantiles of the pool's volume
-        # above the lip for both, kept or dropped by each one's cross-validation) has every column the other has.
-        self.wide = self.poured if self.poured.excess_knots.size >= self.spill.excess_knots.size else self.spill
-        self.columns = {name: surf.columns_within(self.wide) for name, surf in (("poured", self.poured), ("spill", self.spill))}
+        self.grid_level_weights = self.correction.level_weights(self.hold_axis)
+        # One angle basis serves both surfaces: the one with the hinges (the same quantiles of the pool's volume above
+        # the lip for both, kept or dropped by each one's cross-validation) has every function the other has.
+        self.basis = self.poured if self.poured.angle_terms() >= self.spill.angle_terms() else self.spill
+        self.angle_terms = self.basis.angle_terms()
+        self.columns = {name: surf.columns_within(self.basis) for name, surf in (("poured", self.poured), ("spill", self.spill))}
+        self.grid_hold_basis = self.basis.hold_basis(self.hold_axis)
+        self.grid_angle_ramps = self.basis.angle_basis(float(self.box.high[0]), self.angle_axis)[:, 2 + KNOTS : 2 + 2 * KNOTS]
+        # How far a section's estimate of the poured and spilled volume can be from its exact evaluation: each
+        # evaluates a surface as a sum of at most 64 terms, each no larger than its coefficient (every feature is a
+        # product of three factors of at most 1), with a few roundings per term and one per addition: 128 units in
+        # the last place of the coefficients' sum each, 256 for the two. The correction's bound is
+        # ResidualCorrection.estimate_error.
+        unit = 2.0**-52
+        surface_error = np.array([256 * unit * s.scale * float(np.abs(s.fitted_coef()).sum()) for s in (self.poured, self.spill)])
+        self.estimate_error = surface_error + self.correction.estimate_error(self.box)
 
-    def surfaces_of(self, wide_features: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(poured, spill) surfaces at rows whose features of the wide surface are given."""
-        out = []
-        for name, surf in (("poured", self.poured), ("spill", self.spill)):
-            cols = self.columns[name]
-            own = wide_features if len(cols) == wide_features.shape[1] else np.take(wide_features, cols, axis=1)
-            out.append(surf.of_features(own))
-        return out[0], out[1]
+    def objective_margin(self, spill_limited: bool) -> float:
+        """A bound on how far a plan's cost from ``StartSection.estimate`` can be from the exact one: poured and
+        spilled volume each off by their bound, and through the clipping the spill by both, the received volume by
+        the poured one's and the spill's; a spill limit's penalty weighs the spill 100 times. Four times that."""
+        poured, spill = (float(e) for e in self.estimate_error)
+        spilled = poured + spill
+        received = poured + spilled
+        return 4.0 * (received + SPILL_WEIGHT * spilled + (SPILL_PENALTY * spilled if spill_limited else 0.0))
+
+    def forms_from(self, start: float) -> FloatArray:
+        """(angle terms, 2 · hold terms): the poured and the spill surface from ``start`` as bilinear forms of the
+        angle and hold bases (``MonotoneSurface.from_start``), side by side."""
+        return np.hstack([surf.from_start(start, self.angle_terms) for surf in (self.poured, self.spill)])
+
+    def grid_angle_basis(self, start: float) -> FloatArray:
+        """(grid angles, angle terms) ``MonotoneSurface.angle_basis`` of the basis surface on the grid's angles; their
+        ramps are the pair's, the volume above the lip the start's."""
+        above = self.static(start, self.angle_axis) / self.basis.scale
+        ramps = self.grid_angle_ramps
+        return np.column_stack(
+            [np.ones(len(above)), above, above[:, None] * ramps, ramps, np.maximum(0.0, above[:, None] - self.basis.excess_knots)]
+        )
 
     @property
     def plannable(self) -> bool:
@@ -116,17 +144,18 @@ class PairModel:
 
     def predict_rows(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(received, spilled) mL at rows of (start volume, stop angle, hold)."""
-        return self._corrected(x, self._surfaces(x) + self.correction(x))
+        corrected = self._surfaces(x) + self.correction(x)
+        return self._corrected(x[:, 0], corrected[:, 0], corrected[:, 1])
 
     def _surfaces(self, x: FloatArray) -> FloatArray:
         """(n, 2): the poured and spill surfaces at rows ``x``, uncorrected."""
         return np.column_stack([self.poured(x), self.spill(x)])
 
-    def _corrected(self, x: FloatArray, poured_spill: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(received, spilled) from corrected (poured, spill) columns, within what the start volume and the pair's
+    def _corrected(self, start: FloatArray | float, poured: FloatArray, spill: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(received, spilled) from corrected poured and spill volumes, within what the start volume and the pair's
         least spill share allow."""
-        poured = np.clip(poured_spill[:, 0], 0.0, x[:, 0])
-        spill = np.minimum(np.maximum(poured_spill[:, 1], self.min_spill_share * poured), poured)
+        poured = np.clip(poured, 0.0, start)
+        spill = np.minimum(np.maximum(spill, self.min_spill_share * poured), poured)
         return poured - spill, spill
 
     def predict(self, start: float, angle: FloatArray, hold: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -138,11 +167,14 @@ class PairModel:
         return StartSection(self, start)
 
     def planning_grid(self, start: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box."""
-        surfaces = np.column_stack(self.surfaces_of(self.wide.grid_features(start, self.angle_axis, self.hold_axis)))
-        x = np.column_stack([np.full(len(surfaces), start), self.grid_angles, self.grid_holds])
-        correction = self.correction.on_grid(start, self.angle_axis, self.hold_axis, self.grid_hold_weights)
-        recv, spill = self._corrected(x, surfaces + correction)
+        """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box: the
+        surfaces as the grid's angle basis × their forms from ``start`` × its hold basis, and the correction
+        (``ResidualCorrection.on_grid``)."""
+        by_angle = self.grid_angle_basis(start) @ self.forms_from(start)  # (angles, surface × hold terms)
+        surfaces = (by_angle.reshape(2 * GRID_ANGLES, -1) @ self.grid_hold_basis.T).reshape(GRID_ANGLES, 2, GRID_HOLDS)
+        correction = self.correction.on_grid(start, self.angle_axis, self.hold_axis, self.grid_level_weights)
+        poured, spill = (surfaces[:, k, :].ravel() + correction[:, k] for k in (0, 1))
+        recv, spill = self._corrected(start, poured, spill)
         return self.grid_angles, self.grid_holds, recv, spill
 
     def neighbourhood(self, start: float, angle: float, hold: float) -> tuple[int, float, float, int]:
@@ -266,12 +298,27 @@ class PairModel:
 
         section = self.section(start)
 
-        def objective(angle: float, hold: float) -> float:
-            r, s = section.at(angle, hold)
-            pen = 0.0 if max_spill is None else max(0.0, s - max_spill) * 100.0
+        def plan_cost(r: float, s: float) -> float:
+            pen = 0.0 if max_spill is None else max(0.0, s - max_spill) * SPILL_PENALTY
             return abs(r - target) + SPILL_WEIGHT * s + pen
 
-        (a1, h1), best_cost = minimize_bounded(objective, (a0, h0), ((a_lo, a_hi), (h_lo, h_hi)), xatol=1e-3, fatol=1e-4)
+        def objective(angle: float, hold: float) -> float:
+            return plan_cost(*section.at(angle, hold))
+
+        def estimate(angle: float, hold: float) -> float:
+            return plan_cost(*section.estimate(angle, hold))
+
+        # The refinement's path depends on its comparisons alone; the estimate decides those it can tell apart
+        # (nearly all) and the exact evaluation the rest, so the plan is the exact evaluation's.
+        (a1, h1), best_cost = minimize_bounded(
+            objective,
+            (a0, h0),
+            ((a_lo, a_hi), (h_lo, h_hi)),
+            xatol=1e-3,
+            fatol=1e-4,
+            estimate=estimate,
+            margin=self.objective_margin(max_spill is not None),
+        )
         if best_cost > objective(a0, h0):
             a1, h1 = a0, h0
         r1, s1 = section.at(a1, h1)
@@ -318,33 +365,96 @@ class PairModel:
 
 class StartSection:
     """A pair's prediction of single plans from one start volume, as ``PairModel.predict`` makes it, number for
-    number, without its arrays: the refinement evaluates about a hundred plans from the same start."""
+    number, without its arrays: the refinement evaluates about a hundred plans from the same start, and compares
+    points a rounding apart (a different last bit there takes it down another path), so each is the row-by-row
+    evaluation's arithmetic: the same products in the same order, the same matrix products. Fixed for the start:
+    the surfaces' start factors and the correction's onset (``ResidualCorrection.at_start``); per point the bases
+    are plain floats and the features three products of small arrays."""
 
     def __init__(self, model: PairModel, start: float) -> None:
         self.start = start
         self.min_spill_share = model.min_spill_share
         self.correction_at = model.correction.at_start(start)
-        self.features_at = model.wide.row_features_from(start)
-        width = len(model.columns["poured" if model.wide is model.poured else "spill"])
-        # (coefficients, scale, columns among the wide features or None for all of them) of each surface
+        basis = model.basis
+        _, angle_index, hold_index = basis.column_bases()
+        # indices into ``bases``: the angle basis first, then the hold basis
+        self.angle_index, self.hold_index = angle_index, hold_index + model.angle_terms
+        self.by_start = basis.start_factors_at(start)
+        self.excess_at, self.scale = model.static.at, basis.scale
+        self.knots = [float(k) for k in basis.excess_knots]
+        (_, self.angle_low, self.hold_low), (_, self.angle_span, self.hold_span) = (
+            [float(v) for v in basis.box.low],
+            [float(v) for v in basis.unit_span],
+        )
+        self.correction_estimate = model.correction.estimate_at_start(start)
+        self._exact: dict[tuple[float, float], tuple[float, float]] = {}
+        forms = model.forms_from(start)  # (angle terms, poured and spill × hold terms)
+        self.forms_by_hold = np.ascontiguousarray(
+            forms.reshape(forms.shape[0], 2, -1).transpose(2, 1, 0).reshape(forms.shape[1] // 2, -1)
+        )
+        self.angle_terms = model.angle_terms
+        width = len(basis.column_bases()[0])
+        # (coefficients, scale, columns among the basis surface's features or None for all of them) of each surface
         self.surfaces = [
-            (surf.fitted_coef(), surf.scale, None if len(model.columns[name]) == width else model.columns[name])
-            for name, surf in (("poured", model.poured), ("spill", model.spill))
+            (surf.fitted_coef(), surf.scale, None if len(cols) == width else cols)
+            for surf, cols in ((model.poured, model.columns["poured"]), (model.spill, model.columns["spill"]))
         ]
 
+    def bases(self, angle: float, hold: float) -> list[float]:
+        """The angle basis (``angle_terms`` functions) and the hold basis of one point, one after the other, in plain
+        floats: ``MonotoneSurface._angle_basis`` and ``_hold_basis`` of the row, the same operations (the clipping
+        written out: ``min(max(x, 0), 1)`` for every x, the sign of a zero included)."""
+        s = self.excess_at(self.start, angle) / self.scale
+        u = (angle - self.angle_low) / self.angle_span
+        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+        ra = [0.0 if (r := (u - o) * KNOTS) < 0.0 else (1.0 if r > 1.0 else r) for o in RAMP_OFFSETS]
+        u = (hold - self.hold_low) / self.hold_span
+        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+        rh = [0.0 if (r := (u - o) * KNOTS) < 0.0 else (1.0 if r > 1.0 else r) for o in RAMP_OFFSETS]
+        return [1.0, s, *[s * r for r in ra], *ra, *[d if (d := s - k) > 0.0 else 0.0 for k in self.knots], 1.0, *rh]
+
     def at(self, angle: float, hold: float) -> tuple[float, float]:
-        """(received, spilled) mL of one plan: ``PairModel.surfaces_of``, the correction and
-        ``PairModel._corrected`` on one row, written out (the refinement's ~100 steps)."""
-        features = self.features_at(angle, hold)
-        correction = self.correction_at(angle, hold)[0]
+        """(received, spilled) mL of one plan: ``MonotoneSurface.features`` of the row, the surfaces, the correction
+        and ``PairModel._corrected``, written out. Kept by point: the refinement's last comparisons and its answer
+        look at the same points again."""
+        known = self._exact.get((angle, hold))
+        if known is None:
+            known = self._exact[(angle, hold)] = self._at(angle, hold)
+        return known
+
+    def _at(self, angle: float, hold: float) -> tuple[float, float]:
+        bases = np.array(self.bases(angle, hold))
+        features = (self.by_start * bases[self.angle_index]) * bases[self.hold_index]
+        correction = self.correction_at(angle, hold)
         (poured_coef, poured_scale, poured_cols), (spill_coef, spill_scale, spill_cols) = self.surfaces
-        poured_features = features if poured_cols is None else np.take(features, poured_cols, axis=1)
-        spill_features = features if spill_cols is None else np.take(features, spill_cols, axis=1)
-        poured = float((poured_features @ poured_coef * poured_scale)[0]) + float(correction[0])
-        spill = float((spill_features @ spill_coef * spill_scale)[0]) + float(correction[1])
-        poured = min(max(poured, 0.0), self.start)
-        spill = min(max(spill, self.min_spill_share * poured), poured)
+        poured_features = features if poured_cols is None else features[poured_cols]
+        spill_features = features if spill_cols is None else features[spill_cols]
+        poured = float(poured_features @ poured_coef) * poured_scale + correction[0]
+        spill = float(spill_features @ spill_coef) * spill_scale + correction[1]
+        return self._received_spilled(poured, spill)
+
+    def estimate(self, angle: float, hold: float) -> tuple[float, float]:
+        """``at`` within ``PairModel.estimate_error`` (of the poured and spilled volume), at half its cost: the
+        surfaces as their bilinear forms from the start between the point's angle and hold bases, and the
+        correction's ``estimate_at_start``."""
+        kernel = self.correction_estimate
+        # one array for the bases and the kernel's query
+        values = np.array([*self.bases(angle, hold), *kernel.query(angle, hold)])
+        n, m = self.angle_terms, self.angle_terms + 1 + KNOTS
+        poured_surface, spill_surface = ((values[n:m] @ self.forms_by_hold).reshape(2, n) @ values[:n]).tolist()
+        correction = kernel.of_query(values[m:])
+        return self._received_spilled(poured_surface + correction[0], spill_surface + correction[1])
+
+    def _received_spilled(self, poured: float, spill: float) -> tuple[float, float]:
+        """``PairModel._corrected`` of one point: ``min(max(...))`` written out."""
+        poured = 0.0 if poured < 0.0 else (self.start if self.start < poured else poured)
+        least = self.min_spill_share * poured
+        spill = least if least > spill else spill
+        spill = poured if poured < spill else spill
         return poured - spill, spill
+
+
+RAMP_OFFSETS = tuple(j / KNOTS for j in range(KNOTS))  # where each ramp of the unit interval starts (surface._ramps)
 
 
 class Planner:
