@@ -28,7 +28,15 @@ from labpour.core.contracts.gateway import CellState, ExecuteRequest, Execution,
 from labpour.core.problems import ProblemError
 from labpour.gateway import __version__
 from labpour.gateway.backends import create_backend
-from labpour.gateway.backends.base import Feature, RobotBackend, RunContext, StopReply, UnlockReply, failed
+from labpour.gateway.backends.base import (
+    Feature,
+    RobotBackend,
+    RobotUnreachable,
+    RunContext,
+    StopReply,
+    UnlockReply,
+    failed,
+)
 from labpour.gateway.cell import CellError
 from labpour.gateway.executions import ExecutionStore, Executor, JobOutcome, KeyConflict, Recorder
 from labpour.gateway.motion import MotionError, TwinError
@@ -124,7 +132,21 @@ def _cell_problem(exc: CellError) -> ProblemError:
     return ProblemError(exc.status, str(exc), field=exc.field)
 
 
-@router.post("/execute", status_code=202, response_model=Execution, summary="Queue a job (idempotent by key)")
+async def _cell_state(gw: Gateway) -> CellState:
+    """The backend's state; a 503 naming ``backend`` while it has no fresh reading of the arm."""
+    try:
+        return await run_in_threadpool(gw.backend.state)
+    except RobotUnreachable as exc:
+        raise _cell_problem(exc) from None
+
+
+@router.post(
+    "/execute",
+    status_code=202,
+    response_model=Execution,
+    summary="Queue a job (idempotent by key)",
+    responses=problem_responses(503),
+)
 async def execute(
     body: ExecuteRequest, request: Request, idempotency_key: str | None = Header(None, alias="Idempotency-Key")
 ) -> JSONResponse:
@@ -136,7 +158,7 @@ async def execute(
     existing = gw.store.by_key(idempotency_key)
     job_dict = body.model_dump(mode="json")["job"]
     if existing is None:
-        robot = (await run_in_threadpool(gw.backend.state)).robot
+        robot = (await _cell_state(gw)).robot
         if robot.safety_mode != "NORMAL":
             raise ProblemError(
                 409,
@@ -272,14 +294,19 @@ async def reset(request: Request, body: ResetRequest | None = None) -> ResetResp
                 field=f"body.liquid_ml.{name}",
             )
     seed = await run_in_threadpool(gw.backend.reset, body.seed if body else None, liquid)
-    return ResetResponse(reset=True, seed=seed, state=await run_in_threadpool(gw.backend.state))
+    return ResetResponse(reset=True, seed=seed, state=await _cell_state(gw))
 
 
-@router.get("/state", summary="Robot, gripper, held object and every container's liquid", response_model=CellState)
+@router.get(
+    "/state",
+    summary="Robot, gripper, held object and every container's liquid",
+    response_model=CellState,
+    responses=problem_responses(503),
+)
 async def state(request: Request) -> CellState:
     # No ETag: the state is a live reading (the twin's clock, a bottle warming on the heater), so no
-    # two readings are equal; it is read in the threadpool.
-    return await run_in_threadpool(_gateway(request).backend.state)
+    # two readings are equal; it is read in the threadpool. A 503 while the arm cannot be read: never an old reading.
+    return await _cell_state(_gateway(request))
 
 
 @router.get("/cell", summary="Named locations, objects, TCP offset and pour start poses")
@@ -392,11 +419,11 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         finally:
             await run_in_threadpool(app.state.gateway.close)
 
-    def twin_ready(app: FastAPI) -> str | None:
-        gw = getattr(app.state, "gateway", None)
+    def backend_ready(app: FastAPI) -> str | None:
+        gw: Gateway | None = getattr(app.state, "gateway", None)
         if gw is None:
-            return "twin not started"
-        return None
+            return "backend not started"
+        return gw.backend.unreachable_reason()
 
     app = create_service_app(
         name=SERVICE_NAME,
@@ -404,7 +431,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         settings=settings,
         routers=[router],
         lifespan=lifespan,
-        readiness=[twin_ready],
+        readiness=[backend_ready],
         description="Robot gateway: a UR5e twin behind UR's own protocols, with an HTTP job API",
     )
     app.state.executions_counter = app.state.metrics.counter("gateway_executions", "Executions accepted", ("kind",))

@@ -44,6 +44,20 @@ class GatewaySettings(ServiceSettings):
         "may take to show as running on RTDE (backend 'ur'); one never seen running by "
         "then has ended between two RTDE packages.",
     )
+    ur_rtde_stale_s: float = Field(
+        0.5,
+        gt=0,
+        le=30,
+        description="Oldest RTDE sample taken as the UR's present state (backend 'ur'); with none "
+        "fresher, /state answers 503, a running job fails and the stream is reconnected.",
+    )
+    ur_rtde_reconnect_max_s: float = Field(
+        2.0,
+        gt=0,
+        le=60,
+        description="Longest wait between two attempts to reconnect RTDE to the UR controller (backend 'ur'); "
+        "the waits double up to it.",
+    )
     serve_ur_sockets: bool = Field(True, description="Serve the twin's UR sockets (backend 'twin').")
 
     def speed(self) -> float | None:

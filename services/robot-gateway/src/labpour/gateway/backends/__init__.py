@@ -19,6 +19,8 @@ def create_backend(settings: GatewaySettings) -> RobotBackend:
             rtde_port=settings.ur_rtde_port,
             seed=settings.seed,
             program_start_s=settings.ur_program_start_s,
+            rtde_stale_s=settings.ur_rtde_stale_s,
+            rtde_reconnect_max_s=settings.ur_rtde_reconnect_max_s,
         )
     from labpour.gateway.backends.twin import TwinBackend
 

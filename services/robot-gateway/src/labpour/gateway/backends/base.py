@@ -32,6 +32,14 @@ class Unsupported(CellError):
         super().__init__(message, "backend", 409)
 
 
+class RobotUnreachable(CellError):
+    """The backend has no fresh reading of the arm (a 503 naming the backend): it reports no state rather than
+    an old one, and a job that runs meanwhile fails."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message, "backend", 503)
+
+
 @dataclass(frozen=True)
 class Capabilities:
     job_kinds: frozenset[str]
@@ -91,6 +99,10 @@ class RobotBackend(Protocol):
         ...
 
     def devices_state(self) -> dict[str, dict[str, Any]]: ...
+
+    def unreachable_reason(self) -> str | None:
+        """Why the backend cannot read the arm now (``state()`` raises ``RobotUnreachable``), or None."""
+        ...
 
     def close(self) -> None: ...
 

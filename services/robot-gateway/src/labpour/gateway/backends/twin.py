@@ -136,6 +136,9 @@ class TwinBackend:
         released = self.robot.unlock()
         return UnlockReply(released=released, safety_mode=self.robot.safety_mode)
 
+    def unreachable_reason(self) -> str | None:
+        return None  # the twin's arm is in this process
+
     def close(self) -> None:
         if self.sockets is not None:
             self.sockets.close()

@@ -26,6 +26,7 @@ from labpour.gateway import primary, rtde
 from labpour.gateway.backends.base import (
     Capabilities,
     EventLog,
+    RobotUnreachable,
     RunContext,
     StopReply,
     UnlockReply,
@@ -82,35 +83,90 @@ class RTDEState(TypedDict):
 
 
 class RTDEReader:
-    """A minimal RTDE protocol-2 client: subscribes to the state the gateway reports, at 125 Hz."""
+    """A minimal RTDE protocol-2 client: subscribes to the state the gateway reports, at 125 Hz, and keeps
+    the subscription.
 
-    def __init__(self, host: str, port: int) -> None:
-        self.sock = socket.create_connection((host, port), timeout=5)
+    A connection that closes, or stays silent for ``stale_after_s``, is dropped and made again (protocol
+    version, output setup, start) after a wait that doubles from ``RECONNECT_FIRST_WAIT_S`` up to
+    ``reconnect_max_s``. ``state()`` answers only a sample younger than ``stale_after_s``: the arm moves at up
+    to a metre a second, so an older one is not where it is, and ``state()`` raises ``RobotUnreachable``."""
+
+    RECONNECT_FIRST_WAIT_S = 0.05
+
+    def __init__(
+        self, host: str, port: int, *, stale_after_s: float = 0.5, reconnect_max_s: float = 2.0, connect_timeout_s: float = 5.0
+    ) -> None:
+        self.address = (host, port)
+        self.stale_after_s = stale_after_s
+        self.reconnect_max_s = reconnect_max_s
+        self.connect_timeout_s = connect_timeout_s
         self.lock = threading.Lock()
         self.latest: RTDEState | None = None
+        self._received_at = 0.0  # time.monotonic() of the latest sample
+        self._problem = "no RTDE data yet"  # why the stream stopped, for the reason state() gives
+        self._sock: socket.socket | None = None
+        self._closed = threading.Event()
         self.updated = threading.Event()
-        self._closed = False
-        if rtde.request(self.sock, RTDEMessage.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2))[0] != 1:
-            raise URError("controller refused RTDE protocol 2")
-        reply = rtde.request(
-            self.sock, RTDEMessage.CONTROL_PACKAGE_SETUP_OUTPUTS, rtde.setup_outputs_payload(125.0, RTDE_OUTPUTS)
-        )
-        if b"NOT_FOUND" in reply:
-            raise URError(f"controller lacks RTDE outputs: {reply[1:].decode()}")
-        if rtde.request(self.sock, RTDEMessage.CONTROL_PACKAGE_START)[0] != 1:
-            raise URError("controller refused RTDE start")
-        self.thread = threading.Thread(target=self._loop, daemon=True, name="ur-rtde-reader")
+        # The first connection is made here: a gateway whose controller does not answer at start-up does not start.
+        sock = self._connect()
+        self.thread = threading.Thread(target=self._loop, args=(sock,), daemon=True, name="ur-rtde-reader")
         self.thread.start()
-        if not self.updated.wait(5):
+        if not self.updated.wait(connect_timeout_s):
+            self.close()
             raise URError("no RTDE data from the controller")
 
-    def _loop(self) -> None:
-        self.sock.settimeout(2.0)
-        while not self._closed:
+    def _connect(self) -> socket.socket:
+        """A new connection, subscribed and started; the read timeout is the staleness limit."""
+        sock = socket.create_connection(self.address, timeout=self.connect_timeout_s)
+        try:
+            if rtde.request(sock, RTDEMessage.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2))[0] != 1:
+                raise URError("controller refused RTDE protocol 2")
+            reply = rtde.request(sock, RTDEMessage.CONTROL_PACKAGE_SETUP_OUTPUTS, rtde.setup_outputs_payload(125.0, RTDE_OUTPUTS))
+            if b"NOT_FOUND" in reply:
+                raise URError(f"controller lacks RTDE outputs: {reply[1:].decode()}")
+            if rtde.request(sock, RTDEMessage.CONTROL_PACKAGE_START)[0] != 1:
+                raise URError("controller refused RTDE start")
+        except BaseException:
+            sock.close()
+            raise
+        sock.settimeout(self.stale_after_s)
+        with self.lock:
+            if self._closed.is_set():
+                sock.close()
+                raise ConnectionError("RTDE reader closed")
+            self._sock = sock
+        return sock
+
+    def _loop(self, sock: socket.socket | None) -> None:
+        wait_s = self.RECONNECT_FIRST_WAIT_S
+        while not self._closed.is_set():
+            if sock is None:
+                if self._closed.wait(wait_s):
+                    return
+                wait_s = min(2 * wait_s, self.reconnect_max_s)
+                try:
+                    sock = self._connect()
+                except (OSError, URError, struct.error, IndexError) as exc:
+                    self._lost(f"reconnecting: {exc or type(exc).__name__}")
+                    continue
+                log.info("RTDE stream from %s:%d resumed", *self.address)
             try:
-                kind, body = rtde.read_package(self.sock)
-            except (OSError, ConnectionError, struct.error):
-                return
+                self._read(sock)
+            except (OSError, struct.error) as exc:  # closed, reset, or silent past the staleness limit
+                if not self._closed.is_set():
+                    log.warning("RTDE stream from %s:%d lost (%s); reconnecting", *self.address, exc or type(exc).__name__)
+                    self._lost(f"connection lost: {exc or type(exc).__name__}")
+            with contextlib.suppress(OSError):
+                sock.close()
+            sock = None
+            if self.updated.is_set():  # that connection delivered: the next attempts start from the first wait
+                wait_s = self.RECONNECT_FIRST_WAIT_S
+            self.updated.clear()
+
+    def _read(self, sock: socket.socket) -> None:
+        """Data packages into ``latest`` until the connection fails (raises)."""
+        while not self._closed.is_set():
+            kind, body = rtde.read_package(sock)
             if kind != RTDEMessage.DATA_PACKAGE:
                 continue
             v = RTDE_FORMAT.unpack(body)
@@ -126,18 +182,45 @@ class RTDEReader:
             )
             with self.lock:
                 self.latest = state
+                self._received_at = time.monotonic()
             self.updated.set()
 
-    def state(self) -> RTDEState:
+    def _lost(self, problem: str) -> None:
         with self.lock:
-            if self.latest is None:
-                raise URError("no RTDE state yet")
-            return self.latest.copy()
+            self._problem = problem
+
+    def _fresh(self) -> tuple[RTDEState | None, str]:
+        """The latest sample if it is fresh, else None and why not."""
+        with self.lock:
+            age = time.monotonic() - self._received_at
+            if self.latest is not None and age <= self.stale_after_s:
+                return self.latest.copy(), ""
+            since = f"for {age:.1f} s" if self.latest is not None else "yet"
+            problem = self._problem
+        host, port = self.address
+        return None, f"the UR controller at {host} is unreachable: no RTDE data from port {port} {since} ({problem})"
+
+    def unreachable_reason(self) -> str | None:
+        """Why there is no fresh sample (None while there is one)."""
+        sample, reason = self._fresh()
+        return None if sample is not None else reason
+
+    def state(self) -> RTDEState:
+        """The latest sample; ``RobotUnreachable`` when it is older than the staleness limit."""
+        sample, reason = self._fresh()
+        if sample is None:
+            raise RobotUnreachable(reason)
+        return sample
 
     def close(self) -> None:
-        self._closed = True
-        with contextlib.suppress(OSError):
-            self.sock.close()
+        with self.lock:
+            self._closed.set()
+            sock = self._sock
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            with contextlib.suppress(OSError):
+                sock.close()
 
 
 class Dashboard:
@@ -161,14 +244,23 @@ class URBackend:
     capabilities = Capabilities(job_kinds=frozenset({"urscript", "pick_place", "pour"}), features=frozenset())
 
     def __init__(
-        self, host: str, *, dashboard_port: int, secondary_port: int, rtde_port: int, seed: int = 0, program_start_s: float = 2.0
+        self,
+        host: str,
+        *,
+        dashboard_port: int,
+        secondary_port: int,
+        rtde_port: int,
+        seed: int = 0,
+        program_start_s: float = 2.0,
+        rtde_stale_s: float = 0.5,
+        rtde_reconnect_max_s: float = 2.0,
     ) -> None:
         self.host = host
         self.program_start_s = program_start_s
         self.description = f"a real UR ({host})"
         self.secondary_port = secondary_port
         self.dashboard = Dashboard(host, dashboard_port)
-        self.rtde = RTDEReader(host, rtde_port)
+        self.rtde = RTDEReader(host, rtde_port, stale_after_s=rtde_stale_s, reconnect_max_s=rtde_reconnect_max_s)
         self._model_robot = Robot(speed_factor=None)  # the cell model's arm: grasps are planned with its geometry
         self.cell = Cell(self._model_robot, seed=seed)
         self._model_robot.set_tcp(self.cell.data["robot"]["tcp_offset"])
@@ -227,6 +319,16 @@ class URBackend:
         )
         return CellState(robot=robot, objects={}, devices={}, simulated_s=s["timestamp"], backend=f"ur@{self.host}")
 
+    def unreachable_reason(self) -> str | None:
+        return self.rtde.unreachable_reason()
+
+    def _state_if_reachable(self) -> CellState | None:
+        """The state for a failed job's record: none while the controller is unreachable."""
+        try:
+            return self.state()
+        except RobotUnreachable:
+            return None
+
     def devices_state(self) -> dict[str, dict[str, Any]]:
         raise Unsupported(f"devices are served by the twin only; this gateway drives {self.description}")
 
@@ -251,16 +353,16 @@ class URBackend:
             controller_s = self._run(self.script_for(plan), log_event, run.stop_requested)
         except _Stopped as exc:
             log_event("aborted", reason=str(exc))
-            return failed(str(exc), self.state(), status="aborted")
+            return failed(str(exc), self._state_if_reachable(), status="aborted")
         except TwinError as exc:
             return failed(
                 getattr(exc, "message", None) or str(exc),
-                self.state(),
+                self._state_if_reachable(),
                 line=getattr(exc, "line", None),
                 column=getattr(exc, "column", None),
             )
         except OSError as exc:
-            return failed(f"controller connection: {exc}", self.state())
+            return failed(f"controller connection: {exc}", self._state_if_reachable())
         with self.cell.lock:  # the model follows what the program did: objects set down where it put them
             for step in _walk(plan.steps):
                 if isinstance(step, Grip) and step.places is not None:
@@ -270,7 +372,7 @@ class URBackend:
             status="succeeded",
             result={**plan.result, "controller_s": controller_s},
             simulated_s=controller_s,
-            final_state=self.state(),
+            final_state=self._state_if_reachable(),
         )
 
     def _run(self, script: str, log_event: EventLog, stop_requested: threading.Event, timeout_s: float = 3600.0) -> float:
@@ -284,14 +386,22 @@ class URBackend:
             self.program_keys.clear()
         if stop_requested.is_set():
             raise _Stopped("stopped by POST /stop before the program was sent")
-        t_start = self.rtde.state()["timestamp"]
+        try:
+            t_start = self.rtde.state()["timestamp"]
+        except RobotUnreachable as exc:
+            raise RobotUnreachable(f"{exc}; the program was not sent") from None
         self._secondary.sendall(script.encode())
         log_event("program sent", bytes=len(script))
         sent_at = time.monotonic()
         deadline = sent_at + timeout_s
         started = False
         while time.monotonic() < deadline:
-            s = self.rtde.state()
+            try:
+                s = self.rtde.state()
+            except RobotUnreachable as exc:
+                log_event("controller unreachable", reason=str(exc))
+                message = f"lost the controller while its program ran ({exc}); it may still be running there"
+                raise RobotUnreachable(message) from None
             with self._messages_lock:
                 err = self.errors[0] if self.errors else None
                 keys = [title for title, _ in self.program_keys]
@@ -312,9 +422,11 @@ class URBackend:
             time.sleep(0.01)
         else:
             raise URError("program did not finish in time" if started else "program did not start in time")
-        end = self.rtde.state()
         log_event("program finished")
-        return round(end["timestamp"] - t_start, 4)
+        try:
+            return round(self.rtde.state()["timestamp"] - t_start, 4)
+        except RobotUnreachable:  # the program ended (its key message says so); only its duration is unknown
+            return round(time.monotonic() - sent_at, 4)
 
     def stop(self, reason: str) -> StopReply:
         return StopReply(controller=self.dashboard.command("stop"))

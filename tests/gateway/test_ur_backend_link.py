@@ -1,0 +1,144 @@
+"""The UR backend when its RTDE link to the controller fails: no old reading is reported as the arm's state, a
+job running then fails and says why, and the backend reconnects by itself once the controller answers again.
+
+The controller is a twin process (its own UR sockets); the backend's RTDE connection goes through a relay the
+tests hold back (a silent link: connections stay open, nothing arrives) or kill and bring back on the same port.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from labpour.gateway.app import create_app
+from labpour.gateway.settings import GatewaySettings
+from tests.gateway.conftest import TERMINAL, eventually
+from tests.gateway.live import LiveGateway, live_gateway
+from tests.gateway.relay import Relay
+
+# The staleness limit for these tests: long enough that the twin process on a loaded machine keeps it, short
+# enough that a test sees the link go within seconds.
+STALE_S = 1.0
+
+
+@dataclass
+class Link:
+    controller: LiveGateway
+    rtde: Relay
+    gateway: TestClient
+
+
+@pytest.fixture(scope="module")
+def link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Link]:
+    with (
+        live_gateway(tmp_path_factory.mktemp("link-controller"), "1") as controller,
+        Relay(controller.ur_host, (controller.ur_host, controller.ports["rtde"])) as rtde,
+    ):
+        settings = GatewaySettings(
+            state_dir=tmp_path_factory.mktemp("link-ur"),
+            backend="ur",
+            ur_host=controller.ur_host,
+            ur_dashboard_port=controller.ports["dashboard"],
+            ur_secondary_port=controller.ports["secondary"],
+            ur_rtde_port=rtde.port,
+            ur_rtde_stale_s=STALE_S,
+            ur_rtde_reconnect_max_s=0.5,
+            ur_program_start_s=15.0,  # a twin process on a shared machine may take seconds to start a program
+            serve_ur_sockets=False,
+            log_level="WARNING",
+        )
+        with TestClient(create_app(settings)) as gateway:
+            yield Link(controller, rtde, gateway)
+
+
+@pytest.fixture
+def healthy(link: Link) -> Iterator[Link]:
+    """The link as each test finds it: up, the arm read."""
+    yield link
+    link.rtde.release()
+    if not link.rtde.listening:
+        link.rtde.start()
+    reachable(link)
+
+
+def unreachable(link: Link) -> dict[str, Any]:
+    """The gateway's answers once it says the controller is unreachable: /state's problem."""
+
+    def problem() -> dict[str, Any] | None:
+        response = link.gateway.get("/state")
+        return response.json() if response.status_code == 503 else None  # type: ignore[no-any-return]
+
+    result: dict[str, Any] = eventually(problem, 15, what="GET /state answering 503")
+    return result
+
+
+def reachable(link: Link) -> dict[str, Any]:
+    def state() -> dict[str, Any] | None:
+        response = link.gateway.get("/state")
+        return response.json() if response.status_code == 200 else None  # type: ignore[no-any-return]
+
+    result: dict[str, Any] = eventually(state, 30, what="GET /state answering 200 again")
+    return result
+
+
+def program_running(link: Link) -> bool | None:
+    """Whether the controller runs a program; None while the gateway cannot read it."""
+    response = link.gateway.get("/state")
+    return bool(response.json()["robot"]["program_running"]) if response.status_code == 200 else None
+
+
+def submit(link: Link, job: dict[str, Any]) -> Any:
+    return link.gateway.post("/execute", json={"job": job}, headers={"Idempotency-Key": os.urandom(8).hex()})
+
+
+def test_a_silent_link_reads_unreachable_and_the_backend_reconnects_when_it_speaks_again(healthy: Link) -> None:
+    before = reachable(healthy)["simulated_s"]
+    healthy.rtde.hold()
+    problem = unreachable(healthy)
+    assert problem["errors"][0]["field"] == "backend"
+    assert "unreachable" in problem["detail"] and f"port {healthy.rtde.port}" in problem["detail"]
+    assert healthy.gateway.get("/ready").status_code == 503
+    healthy.rtde.release()
+    after = reachable(healthy)
+    assert after["simulated_s"] > before  # a fresh reading of the controller, not the one before the silence
+    eventually(lambda: healthy.gateway.get("/ready").status_code == 200, 15, what="ready again")
+
+
+def test_a_controller_whose_rtde_server_goes_away_reads_unreachable_until_it_is_back(healthy: Link) -> None:
+    before = reachable(healthy)["simulated_s"]
+    healthy.rtde.kill()
+    assert "unreachable" in unreachable(healthy)["detail"]
+    refused = submit(healthy, {"kind": "urscript", "script": "set_digital_out(2, True)\n"})
+    assert refused.status_code == 503 and refused.json()["errors"][0]["field"] == "backend"
+    healthy.rtde.start()
+    assert reachable(healthy)["simulated_s"] > before
+
+
+def test_a_job_running_when_the_link_goes_fails_and_says_why(healthy: Link) -> None:
+    response = submit(healthy, {"kind": "urscript", "script": "def wait_long():\n  sleep(600)\nend\n"})
+    assert response.status_code == 202, response.text
+    execution_id = response.json()["id"]
+    eventually(lambda: program_running(healthy), 30, what="the program running on the arm")
+    healthy.rtde.kill()
+
+    def finished() -> dict[str, Any] | None:
+        ex: dict[str, Any] = healthy.gateway.get(f"/executions/{execution_id}").json()
+        return ex if ex["status"] in TERMINAL else None
+
+    ex = eventually(finished, 30, what="the running execution finished")
+    assert ex["status"] == "failed"
+    assert "lost the controller while its program ran" in ex["error"]["message"]
+    assert "unreachable" in ex["error"]["message"]
+    assert ex["final_state"] is None  # no old reading stands in for the arm's end state
+    assert "controller unreachable" in [event["event"] for event in ex["timeline"]]
+    healthy.rtde.start()
+    reachable(healthy)
+    # The program went on on the controller (the backend cannot know): stopped here so the next test finds it idle.
+    assert healthy.gateway.post("/stop").status_code == 200
+    assert healthy.gateway.post("/unlock").status_code == 200
+    eventually(lambda: program_running(healthy) is False, 30, what="the program stopped on the arm")
