@@ -5,10 +5,14 @@ under the flask holder."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import httpx
 import pytest
 
+from labpour.orchestrator.dosing import DosingRule
 from labpour.orchestrator.report import doses
+from labpour.orchestrator.settings import OrchestratorSettings
 
 from .conftest import Cell
 from .test_workflows import assert_each_action_once, assert_pours_recorded, assert_record_matches_truth, poured_from_bottles
@@ -17,6 +21,10 @@ PARAMETERS = {"wash_ml": 30.0, "media_ml": 30.0}
 # The twin's per-pour variations from a fixed seed (its default, so the session's other tests see the same twin):
 # after the reset the same pours, so the same doses, on every run.
 SEED = 0
+# The rule the stack's orchestrator doses by: its settings, read from the environment the stack inherits.
+RULE = DosingRule.from_settings(OrchestratorSettings())
+BALANCE_ML = 0.1  # the balance weighs what the twin says arrived to this (asserted for each dose)
+POUR_SDS = 3.0  # a pour delivers within this many of its stated sd (the pour step's expected_sd_ml) of its prediction
 
 
 def test_change_media(cell: Cell) -> None:
@@ -37,19 +45,11 @@ def test_change_media(cell: Cell) -> None:
     dosed = {d["module"]: d for d in doses(run)}
     for module, param in (("add-liquid-wash", "wash_ml"), ("add-liquid-media", "media_ml")):
         dose = dosed[module]
-        assert dose["target_ml"] == PARAMETERS[param]
+        target = PARAMETERS[param]
+        assert dose["target_ml"] == target
         # The balance weighed what the twin says arrived, to a few hundredths of a mL.
-        assert dose["weighed_ml"] == pytest.approx(dose["received_ml"], abs=0.1), dose
-        # The first pour aimed below the target; weighed top-ups brought the flask to it.
-        assert dose["first_planned_ml"] < PARAMETERS[param]
-        weighs = [
-            s for s in run["steps"] if s["id"].startswith(module) and s["id"].endswith(".weigh") and s["status"] == "succeeded"
-        ]
-        assert len(weighs) == dose["pours"]
-        last = weighs[-1]["result"]
-        assert last["deficit_ml"] <= 1.0 or dose["pours"] == 4, last  # within tolerance, or out of top-ups
-        # The benchmark's worst of 80 unseeded doses was 10.0 mL off (an overshooting top-up).
-        assert abs(dose["received_ml"] - dose["target_ml"]) < 12.0, dose
+        assert dose["weighed_ml"] == pytest.approx(dose["received_ml"], abs=BALANCE_ML), dose
+        assert_dosed_by_the_rule(run, module, target, dose)
     flask = truth[run["flask"]]
     # Spent media and wash went to the waste; the flask holds what the media pours delivered, and the record
     # says so to the balance's precision.
@@ -93,3 +93,40 @@ def test_change_media(cell: Cell) -> None:
     direct = httpx.post(cell.stack.config.url("pour-planner") + "/plan-pour", json=asked, timeout=30.0).json()
     assert kept["stop_angle_deg"] == direct["stop_angle_deg"]
     assert kept.get("received_curve") == direct.get("received_curve")
+
+
+def assert_dosed_by_the_rule(run: dict[str, Any], module: str, target: float, dose: dict[str, Any]) -> None:
+    """Each pour of the dose aimed where the dosing rule says, the dose stopped where the rule stops it, and it
+    landed as close to the target as the rule and the last pour's stated uncertainty allow."""
+
+    def succeeded(suffix: str) -> list[dict[str, Any]]:
+        """The results of the dose's steps named ``<module>[.top-up-N]<suffix>`` that ran, in order."""
+        return [
+            s["result"]
+            for s in run["steps"]
+            if s["id"].startswith(f"{module}.") and s["id"].endswith(suffix) and s["status"] == "succeeded"
+        ]
+
+    plans, pours, weighs = succeeded(".plan"), succeeded(".pour"), succeeded(".weigh")
+    assert len(plans) == len(pours) == len(weighs) == dose["pours"], dose
+    # The first pour aims below the target; each top-up at what the balance says is missing, scaled by the share of
+    # its plan the top-up before delivered (the seed makes the pours, so the weighings and aims, the same every run).
+    assert plans[0]["target_ml"] == pytest.approx(RULE.first_aim(target)[0], abs=1e-3)
+    assert dose["first_planned_ml"] < target
+    for top_up, (plan, before) in enumerate(zip(plans[1:], weighs, strict=False), start=1):
+        aim, why = RULE.top_up_aim(target, top_up, before["measured_ml"], before["pour_measured_ml"], before["planned_ml"])
+        assert aim is not None, (top_up, why)  # a top-up only where the rule asks for one
+        assert plan["target_ml"] == pytest.approx(max(aim, 0.1), abs=1e-3), (top_up, why)
+    # It stops at the first weighing within the tolerance below the target, or when the top-ups run out.
+    last = weighs[-1]
+    within = last["deficit_ml"] <= RULE.tolerance_ml
+    assert within or dose["pours"] == 1 + RULE.top_ups, last
+    # So the dose is off the target by what the last pour delivered beyond (or short of) what was missing before it:
+    # within POUR_SDS of its stated sd of its prediction, and, where the rule stopped it, short by at most the tolerance.
+    missing = target - (weighs[-2]["measured_ml"] if len(weighs) > 1 else 0.0)
+    predicted, sd = pours[-1]["expected_received_ml"], pours[-1]["expected_sd_ml"]
+    lowest, highest = predicted - POUR_SDS * sd - missing, predicted + POUR_SDS * sd - missing
+    if within:
+        lowest = max(lowest, -RULE.tolerance_ml)
+    error = dose["received_ml"] - target
+    assert lowest - BALANCE_ML <= error <= highest + BALANCE_ML, (dose, pours[-1], missing)
