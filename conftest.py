@@ -6,7 +6,9 @@
 
 ``pytest -m "not e2e and not sim"`` (``make test-fast``) is the fast tier. The tier follows from where a test
 lives, so a new test file in one of these places is marked without a decorator; a file elsewhere that starts
-a simulation goes into ``SIM`` here.
+a simulation goes into ``TIERS["sim"]`` here, and a single test that starts one in a file that otherwise does not
+carries ``@pytest.mark.sim`` itself (the orchestrator's schemathesis run and its gateway contract test, the
+service kit's gateway).
 """
 
 from __future__ import annotations

@@ -25,7 +25,11 @@ SERVICES = {
 KIT_PATHS = {"/health", "/ready", "/metrics"}
 
 
-@pytest.fixture(params=sorted(SERVICES), scope="module")
+# The gateway's app starts its twin (PyBullet): that service's tests are in the `sim` tier.
+@pytest.fixture(
+    params=[pytest.param(name, marks=pytest.mark.sim) if name == "robot-gateway" else name for name in sorted(SERVICES)],
+    scope="module",
+)
 def service(request, tmp_path_factory) -> Iterator[tuple[str, TestClient]]:
     app_module, settings_module, settings_class = SERVICES[request.param]
     settings_type = getattr(importlib.import_module(settings_module), settings_class)

@@ -83,6 +83,7 @@ def test_vision_offers_what_the_estimate_and_analyze_steps_use() -> None:
     assert {"confluence_pct", "cell_count", "method"} <= response_fields(doc, cells, "200")
 
 
+@pytest.mark.sim  # the gateway app starts its twin
 def test_gateway_has_every_device_operation_location_and_object_the_workflows_name(tmp_path) -> None:
     gateway_app = pytest.importorskip("labpour.gateway.app")
     from fastapi.testclient import TestClient

@@ -135,6 +135,7 @@ def test_every_status_a_route_answers_is_documented_with_the_problem_schema(clie
     assert garbled.status_code == 400
 
 
+@pytest.mark.sim  # a live gateway: the twin
 @pytest.mark.timeout(900)  # a shared, loaded machine runs the fuzzer several times slower
 def test_schemathesis_finds_no_server_error_schema_violation_or_undocumented_status(tmp_path: Path) -> None:
     # A live gateway (the twin at max speed) answers the inventory routes; the step engine is off, so no run the
