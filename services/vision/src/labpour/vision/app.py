@@ -16,7 +16,7 @@ import logging
 import time
 from collections.abc import AsyncIterator, Mapping
 from contextlib import asynccontextmanager
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import cv2
 import numpy as np
@@ -218,38 +218,41 @@ def _known_vessels() -> Mapping[str, Container]:
     return CONTAINERS
 
 
-def build_router() -> APIRouter:
-    router = APIRouter(tags=["vision"])
-    estimate_doc = {
+def _json_or_form_body(model: type[RequestModel], form_fields: dict[str, Any]) -> dict[str, Any]:
+    """The ``openapi_extra`` of a route that reads its body itself (``_read_request``): the JSON form is the
+    model, the multipart form ``form_fields``, of which the file field ``image`` is required."""
+    return {
         "requestBody": {
             "content": {
-                "application/json": {"schema": EstimateVolumeRequest.model_json_schema()},
-                "multipart/form-data": {
-                    "schema": {
-                        "type": "object",
-                        "required": ["image"],
-                        "properties": {
-                            "image": {"type": "array", "items": {"type": "string", "format": "binary"}},
-                            "vessel": {"type": "string"},
-                            "vessel_volume_ml": {"type": "number"},
-                            "fx": {"type": "number"},
-                            "fy": {"type": "number"},
-                            "cx": {"type": "number"},
-                            "cy": {"type": "number"},
-                            "camera_pose": {
-                                "type": "string",
-                                "description": "JSON 4×4 camera-to-vessel transform (see the JSON form)",
-                            },
-                            "camera_poses": {"type": "string", "description": "JSON list of 4×4 transforms, one per image"},
-                            "return_masks": {"type": "boolean"},
-                            "return_depth": {"type": "boolean"},
-                        },
-                    }
-                },
+                "application/json": {"schema": model.model_json_schema()},
+                "multipart/form-data": {"schema": {"type": "object", "required": ["image"], "properties": form_fields}},
             },
             "required": True,
         }
     }
+
+
+def build_router() -> APIRouter:
+    router = APIRouter(tags=["vision"])
+    estimate_doc = _json_or_form_body(
+        EstimateVolumeRequest,
+        {
+            "image": {"type": "array", "items": {"type": "string", "format": "binary"}},
+            "vessel": {"type": "string"},
+            "vessel_volume_ml": {"type": "number"},
+            "fx": {"type": "number"},
+            "fy": {"type": "number"},
+            "cx": {"type": "number"},
+            "cy": {"type": "number"},
+            "camera_pose": {
+                "type": "string",
+                "description": "JSON 4×4 camera-to-vessel transform (see the JSON form)",
+            },
+            "camera_poses": {"type": "string", "description": "JSON list of 4×4 transforms, one per image"},
+            "return_masks": {"type": "boolean"},
+            "return_depth": {"type": "boolean"},
+        },
+    )
 
     @router.post(
         "/estimate-volume",
@@ -353,25 +356,14 @@ def build_router() -> APIRouter:
             total_ms=(time.perf_counter() - started) * 1000,
         )
 
-    cells_doc = {
-        "requestBody": {
-            "content": {
-                "application/json": {"schema": AnalyzeCellsRequest.model_json_schema()},
-                "multipart/form-data": {
-                    "schema": {
-                        "type": "object",
-                        "required": ["image"],
-                        "properties": {
-                            "image": {"type": "string", "format": "binary"},
-                            "cell_size_px": {"type": "number"},
-                            "return_mask": {"type": "boolean"},
-                        },
-                    }
-                },
-            },
-            "required": True,
-        }
-    }
+    cells_doc = _json_or_form_body(
+        AnalyzeCellsRequest,
+        {
+            "image": {"type": "string", "format": "binary"},
+            "cell_size_px": {"type": "number"},
+            "return_mask": {"type": "boolean"},
+        },
+    )
 
     @router.post(
         "/analyze-cells",

@@ -21,6 +21,7 @@ from labpour.core.contracts.orchestrator import (
 from labpour.core.problems import ProblemError
 from labpour.orchestrator import inventory as inv
 from labpour.orchestrator.api.deps import HandlersDep, SettingsDep, StoreDep
+from labpour.orchestrator.api.routes import found_or_404
 from labpour.orchestrator.belief import entered_sd_ml, unknown_fill
 from labpour.orchestrator.settings import OrchestratorSettings
 from labpour.orchestrator.store import (
@@ -77,9 +78,7 @@ def correct_inventory(name: str, body: InventoryCorrection, store: StoreDep, set
     if "volume_ml" in changes:
         changes.setdefault("volume_sd_ml", _entered_sd_ml(changes["volume_ml"], settings))
     with store.write() as session:
-        row = session.get(InventoryRow, name)
-        if row is None:
-            raise ProblemError(404, f"No object {name} in the inventory", field="path.name")
+        row = found_or_404(session.get(InventoryRow, name), f"No object {name} in the inventory", field="path.name")
         if "volume_ml" in changes and row.capacity_ml is not None and changes["volume_ml"] > row.capacity_ml:
             raise ProblemError(
                 422,

@@ -38,6 +38,7 @@ from labpour.core.idempotency import IDEMPOTENCY_HEADER
 from labpour.core.problems import ProblemError
 from labpour.orchestrator import layout
 from labpour.orchestrator.api.deps import EngineDep, HandlersDep, StoreDep, app_state
+from labpour.orchestrator.api.routes import found_or_404
 from labpour.orchestrator.engine import Engine
 from labpour.orchestrator.feed import FINISHED_EVENT, Frame, sse_frame
 from labpour.orchestrator.store import (
@@ -114,10 +115,7 @@ def run_view(session: Session, run: RunRow, engine: Engine | None = None) -> Run
 
 
 def _get_run(session: Session, run_id: str) -> RunRow:
-    run = session.get(RunRow, run_id)
-    if run is None:
-        raise ProblemError(404, f"No run {run_id}", field="path.run_id")
-    return run
+    return found_or_404(session.get(RunRow, run_id), f"No run {run_id}", field="path.run_id")
 
 
 # ---- runs ------------------------------------------------------------------------------------------------
@@ -601,7 +599,5 @@ def step_plan(run_id: str, index: Annotated[int, FastAPIPath(ge=0, le=MAX_STEP_I
     responses={200: {"content": {"image/png": {}}}, **problem_responses(404)},
 )
 def run_image(run_id: str, name: str, handlers: HandlersDep) -> FileResponse:
-    path = handlers.image_path(run_id, name)
-    if path is None:
-        raise ProblemError(404, f"No image {name} for run {run_id}", field="path.name")
+    path = found_or_404(handlers.image_path(run_id, name), f"No image {name} for run {run_id}", field="path.name")
     return FileResponse(path, media_type="image/png")

@@ -10,7 +10,7 @@ from labpour.core.contracts.orchestrator import (
     WorkflowList,
     WorkflowStep,
 )
-from labpour.core.problems import ProblemError
+from labpour.orchestrator.api.routes import found_or_404
 from labpour.orchestrator.workflows import WORKFLOWS, Workflow
 
 router = APIRouter()
@@ -50,7 +50,4 @@ def list_workflows() -> WorkflowList:
 
 @router.get("/workflows/{workflow_id}", response_model=WorkflowInfo, tags=["workflows"], responses=problem_responses(404))
 def get_workflow(workflow_id: str) -> WorkflowInfo:
-    wf = WORKFLOWS.get(workflow_id)
-    if wf is None:
-        raise ProblemError(404, f"No workflow {workflow_id!r}", field="path.workflow_id")
-    return workflow_info(wf)
+    return workflow_info(found_or_404(WORKFLOWS.get(workflow_id), f"No workflow {workflow_id!r}", field="path.workflow_id"))
