@@ -20,6 +20,7 @@ from typing import Any
 import httpx
 
 from labpour.core.testing import eventually
+from labpour.gateway.settings import GatewaySettings
 
 UR_STANDARD_PORTS = {"dashboard": 29999, "primary": 30001, "secondary": 30002, "realtime": 30003, "rtde": 30004}
 
@@ -111,3 +112,23 @@ def wait_idle(gw: LiveGateway, timeout_s: float = 30) -> dict[str, Any]:
         return None if state["robot"]["program_running"] else state
 
     return eventually(idle, timeout_s, what="the twin idle (no program running)")
+
+
+def ur_backend_settings(controller: LiveGateway, state_dir: Path, **overrides: Any) -> GatewaySettings:
+    """A gateway whose UR backend drives ``controller`` as it would a real controller. The controller is a twin
+    process on a shared machine: a program may take seconds to start, and its RTDE stream may pause for longer
+    than a real controller's."""
+    values: dict[str, Any] = {
+        "state_dir": state_dir,
+        "backend": "ur",
+        "ur_host": controller.ur_host,
+        "ur_dashboard_port": controller.ports["dashboard"],
+        "ur_secondary_port": controller.ports["secondary"],
+        "ur_rtde_port": controller.ports["rtde"],
+        "serve_ur_sockets": False,
+        "log_level": "WARNING",
+        "ur_program_start_s": 15.0,
+        "ur_rtde_stale_s": 5.0,
+    }
+    values.update(overrides)
+    return GatewaySettings(**values)

@@ -17,9 +17,8 @@ from fastapi.testclient import TestClient
 
 from labpour.core.contracts.gateway import CellState, Execution
 from labpour.gateway.app import create_app
-from labpour.gateway.settings import GatewaySettings
 from tests.gateway.conftest import TERMINAL, eventually, make_settings
-from tests.gateway.live import live_gateway
+from tests.gateway.live import live_gateway, ur_backend_settings
 
 
 @dataclass
@@ -44,19 +43,7 @@ def backed(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFact
             )
         return
     with live_gateway(tmp_path_factory.mktemp("contract-controller"), "10") as controller:
-        settings = GatewaySettings(
-            state_dir=tmp_path_factory.mktemp("contract-ur"),
-            backend="ur",
-            ur_host=controller.ur_host,
-            ur_dashboard_port=controller.ports["dashboard"],
-            ur_secondary_port=controller.ports["secondary"],
-            ur_rtde_port=30004,
-            serve_ur_sockets=False,
-            log_level="WARNING",
-            # The controller here is a twin process on a shared machine: a program may take
-            # seconds to start.
-            ur_program_start_s=15.0,
-        )
+        settings = ur_backend_settings(controller, tmp_path_factory.mktemp("contract-ur"))
         with TestClient(create_app(settings)) as client:
             yield Backed("ur", client, controller.state, frozenset(), frozenset({"urscript", "pick_place", "pour"}))
 

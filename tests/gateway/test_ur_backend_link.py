@@ -16,9 +16,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from labpour.gateway.app import create_app
-from labpour.gateway.settings import GatewaySettings
 from tests.gateway.conftest import TERMINAL, eventually
-from tests.gateway.live import LiveGateway, live_gateway
+from tests.gateway.live import LiveGateway, live_gateway, ur_backend_settings
 from tests.gateway.relay import Relay
 
 # The staleness limit for these tests: long enough that the twin process on a loaded machine keeps it, short
@@ -39,18 +38,12 @@ def link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Link]:
         live_gateway(tmp_path_factory.mktemp("link-controller"), "1") as controller,
         Relay(controller.ur_host, (controller.ur_host, controller.ports["rtde"])) as rtde,
     ):
-        settings = GatewaySettings(
-            state_dir=tmp_path_factory.mktemp("link-ur"),
-            backend="ur",
-            ur_host=controller.ur_host,
-            ur_dashboard_port=controller.ports["dashboard"],
-            ur_secondary_port=controller.ports["secondary"],
+        settings = ur_backend_settings(
+            controller,
+            tmp_path_factory.mktemp("link-ur"),
             ur_rtde_port=rtde.port,
             ur_rtde_stale_s=STALE_S,
             ur_rtde_reconnect_max_s=0.5,
-            ur_program_start_s=15.0,  # a twin process on a shared machine may take seconds to start a program
-            serve_ur_sockets=False,
-            log_level="WARNING",
         )
         with TestClient(create_app(settings)) as gateway:
             yield Link(controller, rtde, gateway)
@@ -66,24 +59,23 @@ def healthy(link: Link) -> Iterator[Link]:
     reachable(link)
 
 
-def unreachable(link: Link) -> dict[str, Any]:
-    """The gateway's answers once it says the controller is unreachable: /state's problem."""
+def answering(link: Link, status: int, timeout_s: float) -> dict[str, Any]:
+    """GET /state's body once it answers ``status`` (503: the problem saying the controller is unreachable)."""
 
-    def problem() -> dict[str, Any] | None:
+    def body() -> dict[str, Any] | None:
         response = link.gateway.get("/state")
-        return response.json() if response.status_code == 503 else None  # type: ignore[no-any-return]
+        return response.json() if response.status_code == status else None  # type: ignore[no-any-return]
 
-    result: dict[str, Any] = eventually(problem, 15, what="GET /state answering 503")
+    result: dict[str, Any] = eventually(body, timeout_s, what=f"GET /state answering {status}")
     return result
+
+
+def unreachable(link: Link) -> dict[str, Any]:
+    return answering(link, 503, 15)
 
 
 def reachable(link: Link) -> dict[str, Any]:
-    def state() -> dict[str, Any] | None:
-        response = link.gateway.get("/state")
-        return response.json() if response.status_code == 200 else None  # type: ignore[no-any-return]
-
-    result: dict[str, Any] = eventually(state, 30, what="GET /state answering 200 again")
-    return result
+    return answering(link, 200, 30)
 
 
 def program_running(link: Link) -> bool | None:
