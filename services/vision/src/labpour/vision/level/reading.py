@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labpour.core.containers import Container
 from labpour.vision.level.strips import ROWS, row_to_height
 
 WINDOW_ROWS = 4  # either side of the most likely row: the estimate ignores far-off secondary peaks
@@ -27,7 +28,8 @@ class LevelReading:
 def _softmax(logits: np.ndarray, temperature: float) -> np.ndarray:
     z = np.asarray(logits, dtype=np.float64) / temperature
     p = np.exp(z - z.max())
-    return p / p.sum()
+    probabilities: np.ndarray = p / p.sum()
+    return probabilities
 
 
 def _quantile_row(p: np.ndarray, q: float) -> float:
@@ -74,9 +76,9 @@ class IntervalCalibration:
         return IntervalCalibration(temperature=float(np.sqrt(lo * hi)))
 
 
-def volume_and_interval(container: object, reading: LevelReading) -> tuple[float, float, float, float]:
+def volume_and_interval(container: Container, reading: LevelReading) -> tuple[float, float, float, float]:
     """(fill height m, volume mL, interval low mL, interval high mL) for ``container``."""
     rows = np.clip(np.array([reading.row, *reading.interval_rows]), -0.5, ROWS - 0.5)
     heights = np.asarray(row_to_height(container, rows), dtype=np.float64)
-    volumes = np.asarray(container.interior_volume_ml(heights), dtype=np.float64)  # type: ignore[attr-defined]
+    volumes = np.asarray(container.interior_volume_ml(heights), dtype=np.float64)
     return float(heights[0]), float(volumes[0]), float(volumes[1]), float(volumes[2])

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from labpour.core.containers import Container
 from labpour.render.camera import CameraPose, Intrinsics
 
 ROWS = 128
@@ -40,24 +41,27 @@ class Strip:
     visible_fraction: float  # of the sample points that fall inside the image
 
 
-def row_heights(container: object) -> np.ndarray:
+def row_heights(container: Container) -> np.ndarray:
     """Heights (m, container frame) of the strip's rows: centres of ROWS equal bins, bottom to fill line."""
-    bottom = float(container.inner_stations.z_bottom)  # type: ignore[attr-defined]
-    top = float(container.fill_line_height_m)  # type: ignore[attr-defined]
-    return bottom + (np.arange(ROWS) + 0.5) / ROWS * (top - bottom)
+    bottom = float(container.inner_stations.z_bottom)
+    top = float(container.fill_line_height_m)
+    heights: np.ndarray = bottom + (np.arange(ROWS) + 0.5) / ROWS * (top - bottom)
+    return heights
 
 
-def height_to_row(container: object, height_m: float | np.ndarray) -> float | np.ndarray:
+def height_to_row(container: Container, height_m: float | np.ndarray) -> float | np.ndarray:
     """Continuous row coordinate (0 = centre of the first row) of a height."""
-    bottom = float(container.inner_stations.z_bottom)  # type: ignore[attr-defined]
-    top = float(container.fill_line_height_m)  # type: ignore[attr-defined]
-    return (np.asarray(height_m) - bottom) / (top - bottom) * ROWS - 0.5
+    bottom = float(container.inner_stations.z_bottom)
+    top = float(container.fill_line_height_m)
+    row: float | np.ndarray = (np.asarray(height_m) - bottom) / (top - bottom) * ROWS - 0.5
+    return row
 
 
-def row_to_height(container: object, row: float | np.ndarray) -> float | np.ndarray:
-    bottom = float(container.inner_stations.z_bottom)  # type: ignore[attr-defined]
-    top = float(container.fill_line_height_m)  # type: ignore[attr-defined]
-    return bottom + (np.asarray(row) + 0.5) / ROWS * (top - bottom)
+def row_to_height(container: Container, row: float | np.ndarray) -> float | np.ndarray:
+    bottom = float(container.inner_stations.z_bottom)
+    top = float(container.fill_line_height_m)
+    height: float | np.ndarray = bottom + (np.asarray(row) + 0.5) / ROWS * (top - bottom)
+    return height
 
 
 def _boundary_radius(angle: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -71,12 +75,13 @@ def _boundary_radius(angle: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.ndar
         outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0) - r > 0
         hi = np.where(outside, mid, hi)
         lo = np.where(outside, lo, mid)
-    return 0.5 * (lo + hi)
+    radius: np.ndarray = 0.5 * (lo + hi)
+    return radius
 
 
-def far_wall_points(container: object, pose: CameraPose, heights_m: np.ndarray) -> np.ndarray:
+def far_wall_points(container: Container, pose: CameraPose, heights_m: np.ndarray) -> np.ndarray:
     """Points of the inner wall facing away from the camera, len(heights) × COLUMNS × 3 in the container frame."""
-    cx, a, b, r = container.inner_stations.at(heights_m)  # type: ignore[attr-defined]
+    cx, a, b, r = container.inner_stations.at(heights_m)
     camera = pose.position_m
     away = np.arctan2(-camera[1], cx - camera[0])  # per row: the horizontal direction from the camera, past the axis
     angle = away[:, None] + np.linspace(-HALF_SPAN_RAD, HALF_SPAN_RAD, COLUMNS)[None, :]
@@ -88,7 +93,7 @@ def far_wall_points(container: object, pose: CameraPose, heights_m: np.ndarray) 
 
 def extract_strip(
     rgb: np.ndarray,
-    container: object,
+    container: Container,
     pose: CameraPose,
     intrinsics: Intrinsics,
     liquid_probability: np.ndarray,
