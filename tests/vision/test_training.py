@@ -196,3 +196,36 @@ def test_sde_learning_rate_warms_up_over_5_percent_of_the_steps_then_falls_to_5_
     resumed = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(200))
     resumed.load_state_dict(scheduler.state_dict())
     assert resumed.last_epoch == 200
+
+
+def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path):
+    """A level folder (``labpour.vision.level.data``) feeds the LVE the shipped SDE's maps of each image, once:
+    a second run reads them from the run folder's cache; the metrics are reported per folder and within vessels."""
+    data, run = tmp_path / "level-small", tmp_path / "run"
+    render = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(data), "--count", "24", "--seed", "5000"]
+    render += ["--width", "64", "--height", "48", "--spp", "1", "--workers", "1", "--no-progress"]
+    subprocess.run(render, check=True, capture_output=True)
+    splits = [json.loads(p.read_text())["split"] for p in data.glob("[0-9]*.json")]
+    assert {"train", "test"} <= set(splits)
+    train = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(data), "--out", str(run)]
+    train += ["--variant", "depth_volume", "--loss", "relative", "--epochs", "1", "--threads", "1"]
+    subprocess.run(train, check=True, capture_output=True)
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["test_by_folder"]["level-small"]["n"] == splits.count("test")
+    assert metrics["train_samples"] == splits.count("train")
+    assert "within_container_r" in metrics
+    caches = sorted(p.name for p in run.glob("lve-maps-level-small-*.npz"))
+    assert [name.removeprefix("lve-maps-level-small-").split("-")[0] for name in caches] == ["test", "train"]
+    stamps = {p: p.stat().st_mtime_ns for p in run.glob("lve-maps-*.npz")}
+    subprocess.run([*train, "--epochs", "2"], check=True, capture_output=True)
+    assert {p: p.stat().st_mtime_ns for p in run.glob("lve-maps-*.npz")} == stamps
+    assert len(json.loads((run / "history.json").read_text())) == 2
+
+
+def test_lve_refuses_ground_truth_maps_of_a_level_folder(tmp_path):
+    data = tmp_path / "level-one"
+    render = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(data), "--count", "1", "--seed", "5000"]
+    subprocess.run([*render, "--width", "32", "--height", "24", "--spp", "1", "--workers", "1", "--no-progress"], check=True)
+    train = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(data), "--out", str(tmp_path / "run")]
+    out = subprocess.run([*train, "--source", "gt", "--epochs", "1"], check=False, capture_output=True, text=True)
+    assert out.returncode != 0 and "--source processed" in out.stderr

@@ -414,7 +414,70 @@ class LVEArrays:
     vessels: list[str]
 
 
-def _lve_arrays(root: Path, split: str, source: str, variant: str) -> LVEArrays:
+def _concatenate(parts: list[LVEArrays]) -> LVEArrays:
+    if len(parts) == 1:
+        return parts[0]
+    return LVEArrays(
+        np.concatenate([p.maps for p in parts]),
+        np.concatenate([p.volume for p in parts]),
+        np.concatenate([p.vessel_volume for p in parts]),
+        [v for p in parts for v in p.vessels],
+    )
+
+
+def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path) -> LVEArrays:
+    """LVE inputs of a level sample folder (``python -m labpour.vision.level.data``): the shipped SDE's masks and
+    depths of each image, warped to the training camera from the sample's intrinsics and resized exactly as
+    ``VolumeEstimator.estimate`` does, so the LVE trains on what it is served. Cached per folder, split and SDE."""
+    import hashlib
+
+    import cv2
+
+    from labpour.core.containers import get_container
+    from labpour.vision.generate import vessel_volume_ml
+    from labpour.vision.inference import VolumeEstimator
+    from labpour.vision.level import data as level_data
+
+    if source != "processed":
+        raise SystemExit(f"{root}: level sample folders give the SDE's maps only (--source processed)")
+    sde = VolumeEstimator()
+    stems = level_data.complete_stems(root, split)
+    key = hashlib.sha1(json.dumps([sde.version, root.name, split, [s.name for s in stems]]).encode()).hexdigest()[:12]
+    path = cache / f"lve-maps-{root.name}-{split}-{key}.npz"
+    if not path.is_file():
+        from tqdm import tqdm
+
+        hw = tuple(sde.manifest["lve_input_hw"])[::-1]
+        planes, volumes, vessel_volumes, vessels = [], [], [], []
+        for stem in tqdm(stems, desc=f"SDE maps {root.name} {split}", unit="sample"):
+            rgb, meta = level_data.read_sample(stem)
+            k = meta["intrinsics"]
+            seg = sde.segment(rgb, (k["fx"], k["fy"], k["cx"], k["cy"]))
+            depths = np.exp(seg.log_depths).astype(np.float32)
+            four = [seg.masks[0], seg.masks[1], depths[0] * seg.masks[0], depths[1] * seg.masks[1]]
+            planes.append(np.stack([cv2.resize(m.astype(np.float32), hw, interpolation=cv2.INTER_LINEAR) for m in four]))
+            volumes.append(meta["volume_ml"])
+            vessel_volumes.append(vessel_volume_ml(get_container(meta["vessel"])))
+            vessels.append(meta["vessel"])
+        cache.mkdir(parents=True, exist_ok=True)
+        np.savez(
+            path,
+            planes=np.stack(planes).astype(np.float16),
+            volume=np.asarray(volumes, np.float32),
+            vessel_volume=np.asarray(vessel_volumes, np.float32),
+            vessels=np.asarray(vessels),
+        )
+    with np.load(path, allow_pickle=False) as z:
+        planes = z["planes"].astype(np.float32)
+        maps = planes[:, :2] if variant == "masks" else planes[:, 2:]
+        return LVEArrays(np.ascontiguousarray(maps), z["volume"], z["vessel_volume"], [str(v) for v in z["vessels"]])
+
+
+def _lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path) -> LVEArrays:
+    from labpour.vision.level import data as level_data
+
+    if level_data.complete_stems(root):
+        return _level_lve_arrays(root, split, source, variant, cache)
     folders = split_folders(root, split)
     maps: list[NDArray[np.float32]] = []
     volumes: list[float] = []
@@ -475,9 +538,9 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
-    root = Path(args.data[0])
-    train = _lve_arrays(root, "train", args.source, args.variant)
-    test = _lve_arrays(root, "test", args.source, args.variant)
+    train = _concatenate([_lve_arrays(Path(root), "train", args.source, args.variant, out) for root in args.data])
+    tests = {Path(root).name: _lve_arrays(Path(root), "test", args.source, args.variant, out) for root in args.data}
+    test = _concatenate(list(tests.values()))
     n = len(train.volume)
     if n == 0:
         raise SystemExit("no training samples with maps (run `process` first, or use --source gt)")
@@ -538,6 +601,9 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
     pred_test = predict_lve(model, test.maps, test.vessel_volume)
     overall = M.volume_metrics(test.volume, pred_test)
     by_container = M.per_container(test.volume, pred_test, test.vessels)
+    by_folder = {
+        name: M.volume_metrics(part.volume, predict_lve(model, part.maps, part.vessel_volume)) for name, part in tests.items()
+    }
     title = f"LVE {args.variant} on {args.source} maps, held-out test split"
     table = M.markdown_table(overall, by_container, title)
     (out / "results.md").write_text(table)
@@ -558,6 +624,8 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
         "train_minutes": state.train_seconds / 60,
         "test_metrics": overall,
         "per_container": by_container,
+        "test_by_folder": by_folder,
+        "within_container_r": M.within_container_correlation(test.volume, pred_test, test.vessels),
         "seed": args.seed,
         "lr": args.lr,
         "batch_size": args.batch_size,

@@ -102,6 +102,20 @@ def per_container(true_ml: np.ndarray, pred_ml: np.ndarray, vessels: list[str]) 
     return {v: volume_metrics(np.asarray(true_ml)[idx], np.asarray(pred_ml)[idx]) for v, idx in sorted(groups.items())}
 
 
+def within_container_correlation(true_ml: np.ndarray, pred_ml: np.ndarray, vessels: list[str]) -> float:
+    """Mean over containers (3 samples or more) of the Pearson correlation of estimate and truth: whether the
+    estimate follows the fill within one vessel, which a model answering each vessel's mean does not."""
+    groups: dict[str, list[int]] = defaultdict(list)
+    for i, v in enumerate(vessels):
+        groups[v].append(i)
+    rs = []
+    for idx in groups.values():
+        t, p = np.asarray(true_ml, float)[idx], np.asarray(pred_ml, float)[idx]
+        if len(idx) >= 3 and t.std() > 0 and p.std() > 0:
+            rs.append(float(np.corrcoef(t, p)[0, 1]))
+    return float(np.mean(rs)) if rs else float("nan")
+
+
 def markdown_table(overall: dict[str, float], by_container: dict[str, dict[str, float]], title: str) -> str:
     lines = [
         f"### {title}",
