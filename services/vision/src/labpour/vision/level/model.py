@@ -60,4 +60,5 @@ class LevelNet(nn.Module):
 
     def forward(self, strips: torch.Tensor) -> torch.Tensor:
         """``strips``: N × CHANNELS × ROWS × COLUMNS → N × ROWS logits."""
-        return self.head(self.rows(self.stem(row_features(strips)))).squeeze(1)
+        logits: torch.Tensor = self.head(self.rows(self.stem(row_features(strips)))).squeeze(1)
+        return logits

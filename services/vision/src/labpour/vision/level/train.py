@@ -130,10 +130,10 @@ def train_one_epoch(
         target = torch.from_numpy(rows[idx])
         loss = level_loss(model(batch), target)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        torch.autograd.backward(loss)
         optimizer.step()
         scheduler.step()
-        total += float(loss) * len(idx)
+        total += float(loss.detach()) * len(idx)
         count += len(idx)
     return total / count
 
