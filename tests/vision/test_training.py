@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import shutil
 import subprocess
 import sys
 
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 from labpour.vision.export import export_model, load_torch_state
-from labpour.vision.inference import VolumeEstimator
+from labpour.vision.inference import MODELS_DIR, VolumeEstimator
 from labpour.vision.models import LVE
 
 
@@ -217,9 +218,23 @@ def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path):
     caches = sorted(p.name for p in run.glob("lve-maps-level-small-*.npz"))
     assert [name.removeprefix("lve-maps-level-small-").split("-")[0] for name in caches] == ["test", "train"]
     stamps = {p: p.stat().st_mtime_ns for p in run.glob("lve-maps-*.npz")}
-    subprocess.run([*train, "--epochs", "2"], check=True, capture_output=True)
+    models = tmp_path / "models"
+    shutil.copytree(MODELS_DIR, models)
+    before = json.loads((models / "manifest.json").read_text())
+    subprocess.run([*train, "--epochs", "2", "--export", str(models)], check=True, capture_output=True)
     assert {p: p.stat().st_mtime_ns for p in run.glob("lve-maps-*.npz")} == stamps
     assert len(json.loads((run / "history.json").read_text())) == 2
+    after = json.loads((models / "manifest.json").read_text())
+    assert after["sha256"]["lve_depth_volume"] != before["sha256"]["lve_depth_volume"]
+    assert {k: v for k, v in after["sha256"].items() if k != "lve_depth_volume"} == {
+        k: v for k, v in before["sha256"].items() if k != "lve_depth_volume"
+    }
+    low, high = after["metrics"]["depth_volume"]["ratio_quantiles_5_95"]
+    assert 0 < low <= high
+    estimate = VolumeEstimator(models).estimate(np.zeros((240, 320, 3), np.uint8), vessel_volume_ml=300.0)
+    assert estimate.variant == "depth_volume" and estimate.interval_ml == pytest.approx(
+        (estimate.volume_ml * low, estimate.volume_ml * high)
+    )
 
 
 def test_lve_refuses_ground_truth_maps_of_a_level_folder(tmp_path):

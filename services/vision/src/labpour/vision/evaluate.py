@@ -122,10 +122,7 @@ def evaluate(data: Path, out: Path, models_dir: Path, *, limit: int | None, cali
         if len(true):
             M.save_scatter(true, pred, r.vessel, out / f"scatter_{variant}.png", title)
             M.save_table_png(table, out / f"table_{variant}.png")
-            ratio = true / np.maximum(pred, 1.0)  # below 1 mL a ratio says nothing
-            fit, check = ratio[0::2], ratio[1::2]
-            q = [float(np.quantile(fit, 0.05)), float(np.quantile(fit, 0.95))]
-            coverage = float(np.mean((check >= q[0]) & (check <= q[1]))) if len(check) else None
+            q, coverage = M.ratio_interval(true, pred)
             calibration[variant] = IntervalCalibration(
                 ratio_quantiles_5_95=q, coverage_on_other_half=coverage, rmse_ml=overall["rmse_ml"], mape_pct=overall["mape_pct"]
             )

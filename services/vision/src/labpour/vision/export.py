@@ -121,6 +121,33 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
+def export_lve(lve: torch.nn.Module, variant: LVEVariant, path: Path) -> None:
+    """One LVE variant as ONNX: inputs ``maps`` (and ``vessel_volume_ml`` for ``depth_volume``), output ``volume_ml``."""
+    import torch
+
+    from labpour.vision.models import LVE_INPUT_HW
+
+    maps = torch.rand(2, 2, *LVE_INPUT_HW)
+    inputs: tuple[torch.Tensor, ...] = (maps, torch.rand(2) * 500) if variant == "depth_volume" else (maps,)
+    names = ["maps", "vessel_volume_ml"] if variant == "depth_volume" else ["maps"]
+    export_model(lve, inputs, path, names, ["volume_ml"], {**{n: {0: "batch"} for n in names}, "volume_ml": {0: "batch"}})
+
+
+def replace_lve(models_dir: Path, lve: torch.nn.Module, variant: LVEVariant, metrics: dict[str, object]) -> Path:
+    """Write one retrained LVE variant into a models folder beside the others and update its manifest entry
+    (file, hash, held-out metrics and interval calibration); the SDE and the other variants stay as they are."""
+    path = models_dir / LVE_FILES[variant]
+    export_lve(lve, variant, path)
+    manifest_path = models_dir / MANIFEST_FILE
+    manifest = json.loads(manifest_path.read_text())
+    key = f"lve_{variant}"
+    manifest["files"][key] = path.name
+    manifest["sha256"][key] = _sha256(path)
+    manifest.setdefault("metrics", {})[variant] = metrics
+    manifest_path.write_text(json.dumps(manifest, indent=1))
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     import torch
 
@@ -157,17 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         lve = LVE(variant)
         lve.load_state_dict(torch.load(weights, weights_only=True))
-        maps = torch.rand(2, 2, *LVE_INPUT_HW)
-        inputs: tuple[torch.Tensor, ...] = (maps, torch.rand(2) * 500) if variant == "depth_volume" else (maps,)
-        names = ["maps", "vessel_volume_ml"] if variant == "depth_volume" else ["maps"]
-        export_model(
-            lve,
-            inputs,
-            args.out / filename,
-            names,
-            ["volume_ml"],
-            {**{n: {0: "batch"} for n in names}, "volume_ml": {0: "batch"}},
-        )
+        export_lve(lve, variant, args.out / filename)
         files[f"lve_{variant}"] = filename
     manifest = {
         "version": args.version,

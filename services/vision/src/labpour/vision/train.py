@@ -635,6 +635,25 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
     }
     _save_json(out / "metrics.json", summary)
     write_model_card(out / "MODEL_CARD.md", summary, overall, by_container)
+    if args.export is not None:
+        from labpour.vision.export import replace_lve
+
+        quantiles, coverage = M.ratio_interval(test.volume, pred_test)
+        shipped = replace_lve(
+            Path(args.export),
+            model,
+            args.variant,
+            {
+                "ratio_quantiles_5_95": quantiles,
+                "coverage_on_other_half": coverage,
+                "rmse_ml": overall["rmse_ml"],
+                "mape_pct": overall["mape_pct"],
+                "within_container_r": summary["within_container_r"],
+                "held_out": {name: metrics["mape_pct"] for name, metrics in by_folder.items()},
+                "trained_on": [str(p) for p in args.data],
+            },
+        )
+        print(f"exported {shipped}", flush=True)
     return summary
 
 
@@ -700,6 +719,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-minutes", type=float, default=None)
     p.add_argument("--restart", action="store_true")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (.pt or a shipped .onnx)")
+    p.add_argument(
+        "--export", type=Path, default=None, help="models folder: replace this variant's ONNX and manifest entry there"
+    )
     args = parser.parse_args(argv)
     if not args.data:
         parser.error("--data is required")

@@ -102,6 +102,16 @@ def per_container(true_ml: np.ndarray, pred_ml: np.ndarray, vessels: list[str]) 
     return {v: volume_metrics(np.asarray(true_ml)[idx], np.asarray(pred_ml)[idx]) for v, idx in sorted(groups.items())}
 
 
+def ratio_interval(true_ml: np.ndarray, pred_ml: np.ndarray) -> tuple[list[float], float | None]:
+    """The 5 % and 95 % quantiles of true / predicted on the even half of a held-out split, and how often the
+    odd half falls inside them: the served 90 % interval is the estimate times these ratios."""
+    ratio = np.asarray(true_ml, float) / np.maximum(np.asarray(pred_ml, float), 1.0)  # below 1 mL a ratio says nothing
+    fit, check = ratio[0::2], ratio[1::2]
+    q = [float(np.quantile(fit, 0.05)), float(np.quantile(fit, 0.95))]
+    coverage = float(np.mean((check >= q[0]) & (check <= q[1]))) if len(check) else None
+    return q, coverage
+
+
 def within_container_correlation(true_ml: np.ndarray, pred_ml: np.ndarray, vessels: list[str]) -> float:
     """Mean over containers (3 samples or more) of the Pearson correlation of estimate and truth: whether the
     estimate follows the fill within one vessel, which a model answering each vessel's mean does not."""
