@@ -199,13 +199,20 @@ def test_sde_learning_rate_warms_up_over_5_percent_of_the_steps_then_falls_to_5_
     assert resumed.last_epoch == 200
 
 
-def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path):
-    """A level folder (``labpour.vision.level.data``) feeds the LVE the shipped SDE's maps of each image, once:
-    a second run reads them from the run folder's cache; the metrics are reported per folder and within vessels."""
-    data, run = tmp_path / "level-small", tmp_path / "run"
+@pytest.fixture(scope="module")
+def level_folder(tmp_path_factory):
+    """24 tiny level renders: the first block of twelve is held out, the second trains."""
+    data = tmp_path_factory.mktemp("level") / "level-small"
     render = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(data), "--count", "24", "--seed", "5000"]
     render += ["--width", "64", "--height", "48", "--spp", "1", "--workers", "1", "--no-progress"]
     subprocess.run(render, check=True, capture_output=True)
+    return data
+
+
+def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path, level_folder):
+    """A level folder (``labpour.vision.level.data``) feeds the LVE the shipped SDE's maps of each image, once:
+    a second run reads them from the run folder's cache; the metrics are reported per folder and within vessels."""
+    data, run = level_folder, tmp_path / "run"
     splits = [json.loads(p.read_text())["split"] for p in data.glob("[0-9]*.json")]
     assert {"train", "test"} <= set(splits)
     train = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(data), "--out", str(run)]
@@ -244,3 +251,38 @@ def test_lve_refuses_ground_truth_maps_of_a_level_folder(tmp_path):
     train = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(data), "--out", str(tmp_path / "run")]
     out = subprocess.run([*train, "--source", "gt", "--epochs", "1"], check=False, capture_output=True, text=True)
     assert out.returncode != 0 and "--source processed" in out.stderr
+
+
+def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path, level_folder):
+    """``labpour.vision.level.train --members 2``: a checkpoint per member (a second run resumes both), and one
+    ``level.onnx`` whose logits are the members' mean, which the served level estimator loads."""
+    import onnxruntime as ort
+
+    from labpour.vision.level import strips
+    from labpour.vision.level.estimator import LevelEstimator
+    from labpour.vision.level.model import LevelNet
+
+    data, run, models = level_folder, tmp_path / "run", tmp_path / "models"
+    shutil.copytree(MODELS_DIR, models)
+    train = [sys.executable, "-m", "labpour.vision.level.train", "--data", str(data), "--out", str(run), "--members", "2"]
+    subprocess.run([*train, "--epochs", "1", "--batch-size", "8"], check=True, capture_output=True)
+    assert (run / "member-0" / "checkpoint.pt").is_file() and (run / "member-1" / "checkpoint.pt").is_file()
+    out = subprocess.run(
+        [*train, "--epochs", "1", "--batch-size", "8", "--export", str(models)], check=True, capture_output=True, text=True
+    )
+    assert "member 0: resumed after epoch 1" in out.stdout and "member 1: resumed after epoch 1" in out.stdout
+    history = json.loads((run / "history.json").read_text())
+    assert sorted((h["member"], h["epoch"]) for h in history) == [(0, 1), (1, 1)]
+    members = []
+    for k in range(2):
+        member = LevelNet()
+        member.load_state_dict(torch.load(run / f"member-{k}" / "checkpoint.pt", weights_only=False)["model"])
+        members.append(member.eval())
+    x = torch.randn(3, strips.CHANNELS, strips.ROWS, strips.COLUMNS)
+    with torch.no_grad():
+        expected = ((members[0](x) + members[1](x)) / 2).numpy()
+    session = ort.InferenceSession(str(models / "level.onnx"), providers=["CPUExecutionProvider"])
+    served = session.run(None, {"strips": x.numpy()})[0]
+    assert np.allclose(served, expected, atol=1e-4)
+    assert json.loads((models / "manifest.json").read_text())["level"]["members"] == 2
+    LevelEstimator(models)

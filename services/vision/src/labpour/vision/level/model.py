@@ -62,3 +62,16 @@ class LevelNet(nn.Module):
         """``strips``: N × CHANNELS × ROWS × COLUMNS → N × ROWS logits."""
         logits: torch.Tensor = self.head(self.rows(self.stem(row_features(strips)))).squeeze(1)
         return logits
+
+
+class LevelEnsemble(nn.Module):
+    """Members trained alike from different seeds; their row logits are averaged. One member's gross misreadings
+    (a strong secondary line taken for the level) rarely agree with another's, so the average is steadier."""
+
+    def __init__(self, members: list[nn.Module]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+
+    def forward(self, strips: torch.Tensor) -> torch.Tensor:
+        logits: torch.Tensor = torch.stack([member(strips) for member in self.members]).mean(dim=0)
+        return logits

@@ -26,7 +26,7 @@ from torch import nn
 
 from labpour.render.camera import CameraPose, Intrinsics
 from labpour.vision.level import data, strips
-from labpour.vision.level.model import LevelNet
+from labpour.vision.level.model import LevelEnsemble, LevelNet
 from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_and_interval
 
 STRIP_VERSION = 4
@@ -289,6 +289,61 @@ def export_onnx(model: nn.Module, path: Path) -> None:
     )
 
 
+def train_member(
+    args: argparse.Namespace, member: int, folder: Path, train_set: dict[str, Any], test_set: dict[str, Any]
+) -> tuple[nn.Module, list[dict[str, Any]]]:
+    """One ensemble member, seeded ``args.seed + member``; its checkpoint in ``folder`` makes it resumable."""
+    seed = args.seed + member
+    torch.manual_seed(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    model = LevelNet()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    steps_per_epoch = math.ceil(len(train_set["x"]) / args.batch_size)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch, pct_start=0.15
+    )
+    generator = torch.Generator().manual_seed(seed)
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    checkpoint_path = folder / "checkpoint.pt"
+    if checkpoint_path.is_file():
+        state = torch.load(checkpoint_path, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        generator.set_state(state["generator"])
+        history, start_epoch = state["history"], state["epoch"]
+        print(f"member {member}: resumed after epoch {start_epoch}", flush=True)
+
+    for epoch in range(start_epoch, args.epochs):
+        started = time.perf_counter()
+        loss = train_one_epoch(model, train_set["x"], train_set["row"], optimizer, scheduler, args.batch_size, generator)
+        metrics = evaluate(predict_logits(model, test_set["x"]), test_set["row"], test_set["metas"])
+        history.append(
+            {
+                "epoch": epoch + 1,
+                "train_loss": loss,
+                "test_mape_pct": metrics["all"]["mape_pct"],
+                "test_height_mae_mm": metrics["all"]["height_mae_mm"],
+                "seconds": time.perf_counter() - started,
+            }
+        )
+        print(json.dumps({"member": member, **history[-1]}), flush=True)
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "generator": generator.get_state(),
+                "history": history,
+                "epoch": epoch + 1,
+                "args": vars(args),
+            },
+            checkpoint_path,
+        )
+    return model, history
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -306,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weight-decay", type=float, default=1e-3)
     parser.add_argument("--copies", type=int, default=3, help="strips per training sample (the first unjittered)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--members", type=int, default=3, help="ensemble members, seeded --seed, --seed + 1, ...")
     parser.add_argument("--export", type=Path, default=None, help="models folder to write level.onnx and manifest into")
     args = parser.parse_args(argv)
 
@@ -320,53 +376,14 @@ def main(argv: list[str] | None = None) -> int:
     held_out = ", ".join(f"{name} {len(part['x'])}" for name, part in tests.items())
     print(f"train strips {len(train_set['x'])}, held-out {held_out}", flush=True)
 
-    model = LevelNet()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    steps_per_epoch = math.ceil(len(train_set["x"]) / args.batch_size)
-    scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch, pct_start=0.15
-    )
-    generator = torch.Generator().manual_seed(args.seed)
+    members: list[nn.Module] = []
     history: list[dict[str, Any]] = []
-    start_epoch = 0
-    checkpoint_path = run / "checkpoint.pt"
-    if checkpoint_path.is_file():
-        state = torch.load(checkpoint_path, weights_only=False)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        generator.set_state(state["generator"])
-        history, start_epoch = state["history"], state["epoch"]
-        print(f"resumed after epoch {start_epoch}", flush=True)
-
-    for epoch in range(start_epoch, args.epochs):
-        started = time.perf_counter()
-        loss = train_one_epoch(model, train_set["x"], train_set["row"], optimizer, scheduler, args.batch_size, generator)
-        metrics = evaluate(predict_logits(model, test_set["x"]), test_set["row"], test_set["metas"])
-        history.append(
-            {
-                "epoch": epoch + 1,
-                "train_loss": loss,
-                "test_mape_pct": metrics["all"]["mape_pct"],
-                "test_height_mae_mm": metrics["all"]["height_mae_mm"],
-                "seconds": time.perf_counter() - started,
-            }
-        )
-        print(json.dumps(history[-1]), flush=True)
-        torch.save(
-            {
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "generator": generator.get_state(),
-                "history": history,
-                "epoch": epoch + 1,
-                "args": vars(args),
-            },
-            checkpoint_path,
-        )
-        (run / "history.json").write_text(json.dumps(history, indent=1))
-
+    for member in range(args.members):
+        model, member_history = train_member(args, member, run / f"member-{member}", train_set, test_set)
+        members.append(model)
+        history += [{"member": member, **record} for record in member_history]
+    (run / "history.json").write_text(json.dumps(history, indent=1))
+    model = LevelEnsemble(members)
     metrics = evaluate(predict_logits(model, test_set["x"]), test_set["row"], test_set["metas"])
     calibration = IntervalCalibration(metrics["calibration"]["temperature"])
     context = run_context(folders[0])
@@ -397,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
             "rows": strips.ROWS,
             "columns": strips.COLUMNS,
             "strip_version": STRIP_VERSION,
+            "members": args.members,
             "interval_calibration": metrics["calibration"],
             "held_out": {k: metrics["all"][k] for k in ("n", "mape_pct", "median_ape_pct", "height_mae_mm", "coverage_90")},
             "coverage_check_half": metrics["coverage_check_half"],
