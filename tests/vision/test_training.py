@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import shutil
 import subprocess
 import sys
 
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 from labpour.vision.export import export_model, load_torch_state
-from labpour.vision.inference import VolumeEstimator
+from labpour.vision.inference import MODELS_DIR, VolumeEstimator
 from labpour.vision.models import LVE
 
 
@@ -196,3 +197,92 @@ def test_sde_learning_rate_warms_up_over_5_percent_of_the_steps_then_falls_to_5_
     resumed = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(200))
     resumed.load_state_dict(scheduler.state_dict())
     assert resumed.last_epoch == 200
+
+
+@pytest.fixture(scope="module")
+def level_folder(tmp_path_factory):
+    """24 tiny level renders: the first block of twelve is held out, the second trains."""
+    data = tmp_path_factory.mktemp("level") / "level-small"
+    render = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(data), "--count", "24", "--seed", "5000"]
+    render += ["--width", "64", "--height", "48", "--spp", "1", "--workers", "1", "--no-progress"]
+    subprocess.run(render, check=True, capture_output=True)
+    return data
+
+
+def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path, level_folder):
+    """A level folder (``labpour.vision.level.data``) feeds the LVE the shipped SDE's maps of each image, once:
+    a second run reads them from the run folder's cache; the metrics are reported per folder and within vessels."""
+    data, run = level_folder, tmp_path / "run"
+    splits = [json.loads(p.read_text())["split"] for p in data.glob("[0-9]*.json")]
+    assert {"train", "test"} <= set(splits)
+    train = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(data), "--out", str(run)]
+    train += ["--variant", "depth_volume", "--loss", "relative", "--epochs", "1", "--threads", "1"]
+    subprocess.run(train, check=True, capture_output=True)
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["test_by_folder"]["level-small"]["n"] == splits.count("test")
+    assert metrics["train_samples"] == splits.count("train")
+    assert "within_container_r" in metrics
+    caches = sorted(p.name for p in run.glob("lve-maps-level-small-*.npz"))
+    assert [name.removeprefix("lve-maps-level-small-").split("-")[0] for name in caches] == ["test", "train"]
+    stamps = {p: p.stat().st_mtime_ns for p in run.glob("lve-maps-*.npz")}
+    models = tmp_path / "models"
+    shutil.copytree(MODELS_DIR, models)
+    before = json.loads((models / "manifest.json").read_text())
+    subprocess.run([*train, "--epochs", "2", "--export", str(models)], check=True, capture_output=True)
+    assert {p: p.stat().st_mtime_ns for p in run.glob("lve-maps-*.npz")} == stamps
+    assert len(json.loads((run / "history.json").read_text())) == 2
+    after = json.loads((models / "manifest.json").read_text())
+    assert after["sha256"]["lve_depth_volume"] != before["sha256"]["lve_depth_volume"]
+    assert {k: v for k, v in after["sha256"].items() if k != "lve_depth_volume"} == {
+        k: v for k, v in before["sha256"].items() if k != "lve_depth_volume"
+    }
+    low, high = after["metrics"]["depth_volume"]["ratio_quantiles_5_95"]
+    assert 0 < low <= high
+    estimate = VolumeEstimator(models).estimate(np.zeros((240, 320, 3), np.uint8), vessel_volume_ml=300.0)
+    assert estimate.variant == "depth_volume" and estimate.interval_ml == pytest.approx(
+        (estimate.volume_ml * low, estimate.volume_ml * high)
+    )
+
+
+def test_lve_refuses_ground_truth_maps_of_a_level_folder(tmp_path):
+    data = tmp_path / "level-one"
+    render = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(data), "--count", "1", "--seed", "5000"]
+    subprocess.run([*render, "--width", "32", "--height", "24", "--spp", "1", "--workers", "1", "--no-progress"], check=True)
+    train = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(data), "--out", str(tmp_path / "run")]
+    out = subprocess.run([*train, "--source", "gt", "--epochs", "1"], check=False, capture_output=True, text=True)
+    assert out.returncode != 0 and "--source processed" in out.stderr
+
+
+def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path, level_folder):
+    """``labpour.vision.level.train --members 2``: a checkpoint per member (a second run resumes both), and one
+    ``level.onnx`` whose logits are the members' mean, which the served level estimator loads."""
+    import onnxruntime as ort
+
+    from labpour.vision.level import strips
+    from labpour.vision.level.estimator import LevelEstimator
+    from labpour.vision.level.model import LevelNet
+
+    data, run, models = level_folder, tmp_path / "run", tmp_path / "models"
+    shutil.copytree(MODELS_DIR, models)
+    train = [sys.executable, "-m", "labpour.vision.level.train", "--data", str(data), "--out", str(run), "--members", "2"]
+    subprocess.run([*train, "--epochs", "1", "--batch-size", "8"], check=True, capture_output=True)
+    assert (run / "member-0" / "checkpoint.pt").is_file() and (run / "member-1" / "checkpoint.pt").is_file()
+    out = subprocess.run(
+        [*train, "--epochs", "1", "--batch-size", "8", "--export", str(models)], check=True, capture_output=True, text=True
+    )
+    assert "member 0: resumed after epoch 1" in out.stdout and "member 1: resumed after epoch 1" in out.stdout
+    history = json.loads((run / "history.json").read_text())
+    assert sorted((h["member"], h["epoch"]) for h in history) == [(0, 1), (1, 1)]
+    members = []
+    for k in range(2):
+        member = LevelNet()
+        member.load_state_dict(torch.load(run / f"member-{k}" / "checkpoint.pt", weights_only=False)["model"])
+        members.append(member.eval())
+    x = torch.randn(3, strips.CHANNELS, strips.ROWS, strips.COLUMNS)
+    with torch.no_grad():
+        expected = ((members[0](x) + members[1](x)) / 2).numpy()
+    session = ort.InferenceSession(str(models / "level.onnx"), providers=["CPUExecutionProvider"])
+    served = session.run(None, {"strips": x.numpy()})[0]
+    assert np.allclose(served, expected, atol=1e-4)
+    assert json.loads((models / "manifest.json").read_text())["level"]["members"] == 2
+    LevelEstimator(models)
