@@ -8,7 +8,7 @@
 lives, so a new test file in one of these places is marked without a decorator; a file elsewhere that starts
 a simulation goes into ``TIERS["sim"]`` here, and a single test that starts one in a file that otherwise does not
 carries ``@pytest.mark.sim`` itself (the orchestrator's schemathesis run and its gateway contract test, the
-service kit's gateway).
+service kit's gateway, the trainers' tests on level renders).
 """
 
 from __future__ import annotations

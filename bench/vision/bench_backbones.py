@@ -2,7 +2,7 @@
 
 ``python -m bench.vision.bench_backbones [--sizes 640x480,320x240] [--repeat 5]`` prints, per backbone and
 input size, the median forward time of one image (torch, eval, no grad) with the LVE added, and the
-parameter count. Run it when the machine is otherwise quiet: the figures are shared-CPU timings.
+parameter count, into ``bench/results/vision_backbones.md``. Run it when the machine is otherwise quiet.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import time
 
 import torch
 
+from bench.results import ResultLog
 from labpour.vision.models import BACKBONES, LVE, SDE
 
 
@@ -32,11 +33,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--backbones", default=",".join(BACKBONES))
     args = parser.parse_args()
+    log = ResultLog("vision_backbones", "Vision: SDE + LVE latency per backbone")
     torch.set_num_threads(2)
     lve = LVE("depth").eval()
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
-    print("| backbone | input | SDE+LVE median ms | SDE params (M) |")
-    print("|---|---|---|---|")
+    log.print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    log.print("| backbone | input | SDE+LVE median ms | SDE params (M) |")
+    log.print("|---|---|---|---|")
     for backbone in args.backbones.split(","):
         sde = SDE(backbone).eval()
         params = sum(p.numel() for p in sde.parameters()) / 1e6
@@ -49,7 +51,8 @@ def main() -> None:
                     sde(x)
                     lve(torch.rand(1, 2, h, w))
 
-            print(f"| {backbone} | {w}×{h} | {median_ms(run, args.repeat):.0f} | {params:.1f} |", flush=True)
+            log.print(f"| {backbone} | {w}×{h} | {median_ms(run, args.repeat):.0f} | {params:.1f} |")
+    log.write()
 
 
 if __name__ == "__main__":

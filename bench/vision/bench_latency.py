@@ -5,7 +5,8 @@
 * the paper's configuration as the baseline: DeepLab-v3 ResNet-101 SDE + LVE, torch float32, at
   the full 640×480 input (random weights: latency does not depend on their values).
 
-``python -m bench.vision.bench_latency [--n 30] [--baseline-n 5]`` prints p50/p95 in ms and the speed-up.
+``python -m bench.vision.bench_latency [--n 30] [--baseline-n 5]`` prints p50/p95 in ms and the speed-up,
+and writes them to ``bench/results/vision_latency.md`` (date, commit, machine).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import httpx
 import numpy as np
 import torch
 
+from bench.results import ResultLog
 from labpour.core.testing import serve_app
 from labpour.render import render_container_view
 from labpour.vision.app import create_app
@@ -48,6 +50,7 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=30)
     parser.add_argument("--baseline-n", type=int, default=5)
     args = parser.parse_args()
+    log = ResultLog("vision_latency", "Vision: latency per 640×480 image, ours against the paper's configuration")
     view = render_container_view("Gibco_500mL", 300.0, seed=7, distance_m=0.2, width=640, height=480, spp=4, elevation_deg=80)
     png = cv2.imencode(".png", cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
     rows = []
@@ -80,14 +83,16 @@ def main() -> None:
     base_ms = timed(baseline, args.baseline_n)
     rows.append(("paper's configuration (ResNet-101 SDE + LVE, torch, 640×480)", base_ms))
 
-    print(f"torch threads {torch.get_num_threads()}, ONNX backend {estimator.backend}, image 640×480")
-    print("| path | n | p50 ms | p95 ms |")
-    print("|---|---|---|---|")
+    log.print(f"torch threads {torch.get_num_threads()}, ONNX backend {estimator.backend}, image 640×480")
+    log.print("| path | n | p50 ms | p95 ms |")
+    log.print("|---|---|---|---|")
     for name, values in rows:
-        print(f"| {name} | {len(values)} | {statistics.median(values):.1f} | {pct(values, 95):.1f} |")
+        log.print(f"| {name} | {len(values)} | {statistics.median(values):.1f} | {pct(values, 95):.1f} |")
     base = statistics.median(base_ms)
-    print(f"speed-up of our model alone over the baseline: {base / statistics.median(model_ms):.1f}×")
-    print(f"speed-up of our service over HTTP over the baseline: {base / statistics.median(http_ms):.1f}×")
+    log.print(f"speed-up of our model alone over the baseline: {base / statistics.median(model_ms):.1f}×")
+    log.print(f"speed-up of our service over HTTP over the baseline: {base / statistics.median(http_ms):.1f}×")
+
+    log.write()
 
 
 if __name__ == "__main__":

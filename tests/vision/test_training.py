@@ -209,6 +209,7 @@ def level_folder(tmp_path_factory):
     return data
 
 
+@pytest.mark.sim  # renders with Mitsuba
 def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path, level_folder):
     """A level folder (``labpour.vision.level.data``) feeds the LVE the shipped SDE's maps of each image, once:
     a second run reads them from the run folder's cache; the metrics are reported per folder and within vessels."""
@@ -244,6 +245,7 @@ def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path, lev
     )
 
 
+@pytest.mark.sim  # renders with Mitsuba
 def test_lve_refuses_ground_truth_maps_of_a_level_folder(tmp_path):
     data = tmp_path / "level-one"
     render = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(data), "--count", "1", "--seed", "5000"]
@@ -253,6 +255,7 @@ def test_lve_refuses_ground_truth_maps_of_a_level_folder(tmp_path):
     assert out.returncode != 0 and "--source processed" in out.stderr
 
 
+@pytest.mark.sim  # renders with Mitsuba
 def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path, level_folder):
     """``labpour.vision.level.train --members 2``: a checkpoint per member (a second run resumes both), and one
     ``level.onnx`` whose logits are the members' mean, which the served level estimator loads."""
