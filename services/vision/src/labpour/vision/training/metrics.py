@@ -95,10 +95,15 @@ def volume_metrics(true_ml: np.ndarray, pred_ml: np.ndarray) -> dict[str, float]
     }
 
 
-def per_container(true_ml: np.ndarray, pred_ml: np.ndarray, vessels: list[str]) -> dict[str, dict[str, float]]:
+def _indices_by_vessel(vessels: list[str]) -> dict[str, list[int]]:
     groups: dict[str, list[int]] = defaultdict(list)
     for i, v in enumerate(vessels):
         groups[v].append(i)
+    return groups
+
+
+def per_container(true_ml: np.ndarray, pred_ml: np.ndarray, vessels: list[str]) -> dict[str, dict[str, float]]:
+    groups = _indices_by_vessel(vessels)
     return {v: volume_metrics(np.asarray(true_ml)[idx], np.asarray(pred_ml)[idx]) for v, idx in sorted(groups.items())}
 
 
@@ -115,11 +120,8 @@ def ratio_interval(true_ml: np.ndarray, pred_ml: np.ndarray) -> tuple[list[float
 def within_container_correlation(true_ml: np.ndarray, pred_ml: np.ndarray, vessels: list[str]) -> float:
     """Mean over containers (3 samples or more) of the Pearson correlation of estimate and truth: whether the
     estimate follows the fill within one vessel, which a model answering each vessel's mean does not."""
-    groups: dict[str, list[int]] = defaultdict(list)
-    for i, v in enumerate(vessels):
-        groups[v].append(i)
     rs = []
-    for idx in groups.values():
+    for idx in _indices_by_vessel(vessels).values():
         t, p = np.asarray(true_ml, float)[idx], np.asarray(pred_ml, float)[idx]
         if len(idx) >= 3 and t.std() > 0 and p.std() > 0:
             rs.append(float(np.corrcoef(t, p)[0, 1]))
