@@ -435,18 +435,19 @@ def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: 
 
     from labpour.core.containers import get_container
     from labpour.vision.generate import vessel_volume_ml
-    from labpour.vision.inference import VolumeEstimator
+    from labpour.vision.inference import MODELS_DIR, VolumeEstimator
     from labpour.vision.level import data as level_data
 
     if source != "processed":
         raise SystemExit(f"{root}: level sample folders give the SDE's maps only (--source processed)")
-    sde = VolumeEstimator()
+    version = json.loads((MODELS_DIR / "manifest.json").read_text())["version"]
     stems = level_data.complete_stems(root, split)
-    key = hashlib.sha1(json.dumps([sde.version, root.name, split, [s.name for s in stems]]).encode()).hexdigest()[:12]
+    key = hashlib.sha1(json.dumps([version, root.name, split, [s.name for s in stems]]).encode()).hexdigest()[:12]
     path = cache / f"lve-maps-{root.name}-{split}-{key}.npz"
     if not path.is_file():
         from tqdm import tqdm
 
+        sde = VolumeEstimator()  # loaded only when the maps are not cached yet
         hw = tuple(sde.manifest["lve_input_hw"])[::-1]
         planes, volumes, vessel_volumes, vessels = [], [], [], []
         for stem in tqdm(stems, desc=f"SDE maps {root.name} {split}", unit="sample"):
