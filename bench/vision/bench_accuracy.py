@@ -1,9 +1,21 @@
-"""Accuracy of the served models on the held-out synthetic test split.
+"""Accuracy of the served models on the held-out level renders: the geometry method beside the paper's.
 
-``python -m bench.vision.bench_accuracy [--data var/vision/data/synthetic]`` runs
-``python -m labpour.vision.evaluate`` (ONNX Runtime, the shipped models) and prints per-class IoU,
-scale-invariant log RMSE and volume RMSE/MAPE/R² for both LVE variants. The data set lives under
-``var/`` (generate it with ``python -m labpour.vision.generate``); without it this prints why and exits.
+For every held-out sample of each folder (``make vision-data`` builds them: ``var/vision/level`` for the whole
+catalogue from 30–70°, ``level-cell`` for the cell's two containers from its mount, ``level-twin`` from the
+twin camera's two sides), the image goes through the shipped models as served, in process (ONNX Runtime):
+
+- **geometry**: the SDE's segmentation, then the level reader with the sample's camera pose and the named
+  vessel (``LevelEstimator.estimate``); a view it refuses counts as not answered;
+- **the paper's LVE variants**: the same segmentation's masks and depths (``VolumeEstimator.lve_planes``) into
+  ``depth_volume`` (with the vessel's volume), ``depth`` and ``masks``, each with its served 90 % interval.
+
+Per folder and method: MAPE, median and worst error, the 90 % interval's coverage and the mean within-container
+correlation of estimate and truth (whether the estimate follows the fill). The SDE's masks are compared with the
+ground truth warped to the SDE's view (IoU per class).
+
+``python -m bench.vision.bench_accuracy [--data DIR ...] [--limit N]`` prints the tables and writes
+``bench/results/vision_accuracy.{md,json}`` (date, commit, machine). Folders that are missing are skipped, with
+the reason printed.
 """
 
 from __future__ import annotations
@@ -11,25 +23,147 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
-from labpour.vision.evaluate import evaluate
-from labpour.vision.inference import MODELS_DIR
+import numpy as np
+
+from bench.results import RESULTS, ROOT, ResultLog
+from labpour.core.containers import get_container
+from labpour.core.provenance import provenance
+from labpour.render.camera import CameraPose, Intrinsics
+from labpour.vision.generate import vessel_volume_ml
+from labpour.vision.inference import MODELS_DIR, VolumeEstimator, to_training_view
+from labpour.vision.level import data as level_data
+from labpour.vision.level.estimator import LevelEstimator, ViewProblem
+from labpour.vision.training.metrics import within_container_correlation
+
+DEFAULT_FOLDERS = (Path("var/vision/level"), Path("var/vision/level-cell"), Path("var/vision/level-twin"))
+MASKS = level_data.MASK_NAMES
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--data", type=Path, default=Path("var/vision/data/synthetic"))
-    parser.add_argument("--out", type=Path, default=Path("var/vision/eval-bench"))
-    args = parser.parse_args()
-    if not (args.data / "split.json").is_file():
-        print(f"no synthetic data set at {args.data}: run `python -m labpour.vision.generate` first")
-        return 0
-    report = evaluate(args.data, args.out, MODELS_DIR, limit=None, calibrate=False)
-    print(json.dumps(report["segmentation_depth"], indent=1))
-    for variant in ("depth", "depth_volume"):
-        print(variant, json.dumps(report[variant]["overall"]))
-    print((args.out / "evaluation.md").read_text())
+def mask_ious(predicted: np.ndarray, truth: dict[str, np.ndarray], hw: tuple[int, int], intrinsics: Intrinsics) -> list[float]:
+    """IoU of the SDE's masks (its view) with the ground truth warped to that view, per class."""
+    k = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+    ious = []
+    for i, name in enumerate(MASKS):
+        image = np.repeat((truth[name].astype(np.uint8) * 255)[..., None], 3, axis=2)
+        warped = to_training_view(image, hw, k)[..., 0] >= 128
+        union = (warped | predicted[i]).sum()
+        ious.append(float((warped & predicted[i]).sum() / union) if union else 1.0)
+    return ious
+
+
+def read_folder(folder: Path, sde: VolumeEstimator, level: LevelEstimator, limit: int | None) -> list[dict[str, Any]]:
+    records = []
+    stems = level_data.complete_stems(folder, "test")[:limit]
+    for number, stem in enumerate(stems, 1):
+        rgb, meta = level_data.read_sample(stem)
+        masks, _ = level_data.read_ground_truth(stem)
+        container = get_container(meta["vessel"])
+        intrinsics = Intrinsics(**meta["intrinsics"])
+        seg = sde.segment(rgb, (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy))
+        record: dict[str, Any] = {
+            "sample": stem.name,
+            "vessel": meta["vessel"],
+            "true_ml": float(meta["volume_ml"]),
+            "elevation_deg": float(meta["elevation_deg"]),
+            "iou": mask_ious(seg.masks, masks, sde.input_hw, intrinsics),
+        }
+        try:
+            est = level.estimate(rgb, container, CameraPose(np.array(meta["camera_to_container"])), intrinsics, seg)
+        except ViewProblem as problem:
+            record["geometry"] = {"answered": False, "reason": problem.kind}
+        else:
+            record["geometry"] = {
+                "answered": True,
+                "volume_ml": est.volume_ml,
+                "interval_ml": list(est.interval_ml),
+                "low_confidence": est.low_confidence,
+            }
+        planes = sde.lve_planes(seg)
+        for variant in sde.variants:
+            volume = sde.lve_volume(variant, planes, vessel_volume_ml(container) if variant == "depth_volume" else None)
+            record[variant] = {"answered": True, "volume_ml": volume, "interval_ml": list(sde.interval(variant, volume))}
+        records.append(record)
+        if number % 20 == 0 or number == len(stems):
+            print(f"  {folder.name}: {number}/{len(stems)}", flush=True)
+    return records
+
+
+def summary(records: list[dict[str, Any]], method: str) -> dict[str, Any]:
+    answered = [r for r in records if r[method]["answered"]]
+    if not answered:
+        return {"n": len(records), "answered": 0}
+    true = np.array([r["true_ml"] for r in answered])
+    pred = np.array([r[method]["volume_ml"] for r in answered])
+    low = np.array([r[method]["interval_ml"][0] for r in answered])
+    high = np.array([r[method]["interval_ml"][1] for r in answered])
+    ape = np.abs(pred - true) / true * 100
+    return {
+        "n": len(records),
+        "answered": len(answered),
+        "mape_pct": float(ape.mean()),
+        "median_ape_pct": float(np.median(ape)),
+        "worst_error_ml": float(np.abs(pred - true).max()),
+        # a variant without a calibrated interval answers it as the point itself
+        "coverage_90": float(np.mean((low <= true) & (true <= high))) if (high > low).any() else None,
+        "within_container_r": within_container_correlation(true, pred, [r["vessel"] for r in answered]),
+        "flagged": sum(bool(r[method].get("low_confidence")) for r in answered),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, action="append", help="level sample folder (repeatable)")
+    parser.add_argument("--limit", type=int, default=None, help="at most this many held-out samples per folder")
+    args = parser.parse_args(argv)
+    folders = list(args.data or DEFAULT_FOLDERS)
+    sde = VolumeEstimator(MODELS_DIR)
+    level = LevelEstimator(MODELS_DIR)
+    methods = ["geometry", *sde.variants]
+    log = ResultLog("vision_accuracy", "Held-out level renders: the geometry method beside the paper's LVE variants")
+    started = time.perf_counter()
+    results: dict[str, Any] = {"models": {"sde_lve": sde.version, "level": level.version}, "folders": {}}
+    for folder in folders:
+        if not level_data.complete_stems(folder, "test"):
+            print(f"{folder}: no held-out samples (run `make vision-data`); skipped")
+            continue
+        records = read_folder(folder, sde, level, args.limit)
+        ious = np.array([r["iou"] for r in records])
+        results["folders"][folder.name] = {
+            "methods": {m: summary(records, m) for m in methods},
+            "mask_iou": dict(zip(MASKS, ious.mean(axis=0).tolist(), strict=True)),
+            "records": records,
+        }
+    log.print(f"shipped models: SDE + LVE {sde.version}, level reader {level.version}; {time.perf_counter() - started:.0f} s")
+    log.print("")
+    log.print(
+        "| folder | method | answered | MAPE % | median APE % | worst error mL | 90 % coverage | within-container r | flagged |"
+    )
+    log.print("|---|---|---|---|---|---|---|---|---|")
+    for name, folder_result in results["folders"].items():
+        for method, s in folder_result["methods"].items():
+            if not s["answered"]:
+                log.print(f"| {name} | {method} | 0/{s['n']} | | | | | | |")
+                continue
+            coverage = "none" if s["coverage_90"] is None else f"{s['coverage_90']:.2f}"
+            log.print(
+                f"| {name} | {method} | {s['answered']}/{s['n']} | {s['mape_pct']:.1f} | {s['median_ape_pct']:.1f} | "
+                f"{s['worst_error_ml']:.1f} | {coverage} | {s['within_container_r']:.2f} | {s['flagged']} |"
+            )
+    log.print("")
+    log.print("SDE masks against the ground truth (IoU in the SDE's view, mean over the held-out images):")
+    log.print("")
+    log.print("| folder | vessel | liquid | opening | mean |")
+    log.print("|---|---|---|---|---|")
+    for name, folder_result in results["folders"].items():
+        iou = folder_result["mask_iou"]
+        mean = float(np.mean(list(iou.values())))
+        log.print(f"| {name} | {iou['vessel']:.3f} | {iou['liquid']:.3f} | {iou['opening']:.3f} | {mean:.3f} |")
+    log.write()
+    (RESULTS / "vision_accuracy.json").write_text(json.dumps({**provenance(ROOT), **results}, indent=1) + "\n")
     return 0
 
 

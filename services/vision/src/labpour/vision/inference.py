@@ -187,6 +187,24 @@ class VolumeEstimator:
             started=t0,
         )
 
+    def lve_planes(self, seg: Segmentation) -> np.ndarray:
+        """The LVE's four input planes of a segmentation, 4×h×w float32 at ``lve_input_hw``: vessel mask, liquid
+        mask, vessel depth and liquid depth (each depth zero outside its mask). The depth variants read the last
+        two, the masks variant the first two; training on level renders uses the same planes."""
+        depths = np.exp(seg.log_depths[:2]).astype(np.float32)
+        planes = [seg.masks[0], seg.masks[1], depths[0] * seg.masks[0], depths[1] * seg.masks[1]]
+        size = tuple(self.manifest["lve_input_hw"])[::-1]
+        return np.stack([cv2.resize(p.astype(np.float32), size, interpolation=cv2.INTER_LINEAR) for p in planes])
+
+    def lve_volume(self, variant: str, planes: np.ndarray, vessel_volume_ml: float | None = None) -> float:
+        """One LVE variant's volume (mL, not negative) from :meth:`lve_planes`; depth_volume needs the vessel's."""
+        inputs = {"maps": np.ascontiguousarray((planes[:2] if variant == "masks" else planes[2:])[None], dtype=np.float32)}
+        if variant == "depth_volume":
+            if vessel_volume_ml is None:
+                raise ValueError("the depth_volume variant needs the vessel's volume")
+            inputs["vessel_volume_ml"] = np.array([vessel_volume_ml], np.float32)
+        return max(float(self._run(f"lve_{variant}", inputs)[0].reshape(-1)[0]), 0.0)
+
     def estimate(
         self,
         rgb: np.ndarray,
@@ -201,15 +219,7 @@ class VolumeEstimator:
         depths = np.exp(seg.log_depths).astype(np.float32)
         variant = "depth_volume" if vessel_volume_ml is not None and "depth_volume" in self.variants else "depth"
         t2 = time.perf_counter()
-        maps = np.stack([depths[0] * masks[0], depths[1] * masks[1]])[None].astype(np.float32)
-        maps = np.stack([cv2.resize(m, self.manifest["lve_input_hw"][::-1], interpolation=cv2.INTER_LINEAR) for m in maps[0]])[
-            None
-        ]
-        inputs = {"maps": maps}
-        if variant == "depth_volume":
-            inputs["vessel_volume_ml"] = np.array([vessel_volume_ml], np.float32)
-        volume = float(self._run(f"lve_{variant}", inputs)[0].reshape(-1)[0])
-        volume = max(volume, 0.0)
+        volume = self.lve_volume(variant, self.lve_planes(seg), vessel_volume_ml)
         timings["lve_ms"] = (time.perf_counter() - t2) * 1000
         timings["total_ms"] = (time.perf_counter() - seg.started) * 1000
         return Estimate(

@@ -427,11 +427,9 @@ def _concatenate(parts: list[LVEArrays]) -> LVEArrays:
 
 def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path) -> LVEArrays:
     """LVE inputs of a level sample folder (``python -m labpour.vision.level.data``): the shipped SDE's masks and
-    depths of each image, warped to the training camera from the sample's intrinsics and resized exactly as
-    ``VolumeEstimator.estimate`` does, so the LVE trains on what it is served. Cached per folder, split and SDE."""
+    depths of each image, warped to the training camera from the sample's intrinsics (``VolumeEstimator.lve_planes``,
+    what ``estimate`` serves the LVE). Cached per folder, split and SDE."""
     import hashlib
-
-    import cv2
 
     from labpour.core.containers import get_container
     from labpour.vision.generate import vessel_volume_ml
@@ -448,15 +446,11 @@ def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: 
         from tqdm import tqdm
 
         sde = VolumeEstimator()  # loaded only when the maps are not cached yet
-        hw = tuple(sde.manifest["lve_input_hw"])[::-1]
         planes, volumes, vessel_volumes, vessels = [], [], [], []
         for stem in tqdm(stems, desc=f"SDE maps {root.name} {split}", unit="sample"):
             rgb, meta = level_data.read_sample(stem)
             k = meta["intrinsics"]
-            seg = sde.segment(rgb, (k["fx"], k["fy"], k["cx"], k["cy"]))
-            depths = np.exp(seg.log_depths).astype(np.float32)
-            four = [seg.masks[0], seg.masks[1], depths[0] * seg.masks[0], depths[1] * seg.masks[1]]
-            planes.append(np.stack([cv2.resize(m.astype(np.float32), hw, interpolation=cv2.INTER_LINEAR) for m in four]))
+            planes.append(sde.lve_planes(sde.segment(rgb, (k["fx"], k["fy"], k["cx"], k["cy"]))))
             volumes.append(meta["volume_ml"])
             vessel_volumes.append(vessel_volume_ml(get_container(meta["vessel"])))
             vessels.append(meta["vessel"])
