@@ -137,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
             "mask_iou": dict(zip(MASKS, ious.mean(axis=0).tolist(), strict=True)),
             "records": records,
         }
+    if not results["folders"]:
+        print("no held-out samples in any folder: nothing measured, no result file written")
+        return 0
     log.print(f"shipped models: SDE + LVE {sde.version}, level reader {level.version}; {time.perf_counter() - started:.0f} s")
     log.print("")
     log.print(
