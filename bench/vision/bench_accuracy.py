@@ -118,10 +118,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, action="append", help="level sample folder (repeatable)")
     parser.add_argument("--limit", type=int, default=None, help="at most this many held-out samples per folder")
+    parser.add_argument("--models", type=Path, default=MODELS_DIR, help="models folder (manifest.json and ONNX files)")
     args = parser.parse_args(argv)
     folders = list(args.data or DEFAULT_FOLDERS)
-    sde = VolumeEstimator(MODELS_DIR)
-    level = LevelEstimator(MODELS_DIR)
+    sde = VolumeEstimator(args.models)
+    level = LevelEstimator(args.models)
     methods = ["geometry", *sde.variants]
     log = ResultLog("vision_accuracy", "Held-out level renders: the geometry method beside the paper's LVE variants")
     started = time.perf_counter()
