@@ -257,8 +257,9 @@ def test_lve_refuses_ground_truth_maps_of_a_level_folder(tmp_path):
 
 @pytest.mark.sim  # renders with Mitsuba
 def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path, level_folder):
-    """``labpour.vision.level.train --members 2``: a checkpoint per member (a second run resumes both), and one
-    ``level.onnx`` whose logits are the members' mean, which the served level estimator loads."""
+    """``labpour.vision.level.train --members 2``: a checkpoint per member (``--member 1`` trains that one alone; the
+    next run trains the other and a third resumes both), and one ``level.onnx`` whose logits are the members' mean,
+    which the served level estimator loads."""
     import onnxruntime as ort
 
     from labpour.vision.level import strips
@@ -268,8 +269,10 @@ def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path,
     data, run, models = level_folder, tmp_path / "run", tmp_path / "models"
     shutil.copytree(MODELS_DIR, models)
     train = [sys.executable, "-m", "labpour.vision.level.train", "--data", str(data), "--out", str(run), "--members", "2"]
+    subprocess.run([*train, "--epochs", "1", "--batch-size", "8", "--member", "1"], check=True, capture_output=True)
+    assert (run / "member-1" / "checkpoint.pt").is_file() and not (run / "member-0").exists()
     subprocess.run([*train, "--epochs", "1", "--batch-size", "8"], check=True, capture_output=True)
-    assert (run / "member-0" / "checkpoint.pt").is_file() and (run / "member-1" / "checkpoint.pt").is_file()
+    assert (run / "member-0" / "checkpoint.pt").is_file()
     out = subprocess.run(
         [*train, "--epochs", "1", "--batch-size", "8", "--export", str(models)], check=True, capture_output=True, text=True
     )

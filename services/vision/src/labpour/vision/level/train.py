@@ -362,8 +362,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--copies", type=int, default=3, help="strips per training sample (the first unjittered)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--members", type=int, default=3, help="ensemble members, seeded --seed, --seed + 1, ...")
+    parser.add_argument(
+        "--member",
+        type=int,
+        default=None,
+        help="train only this member and stop (one process per member runs them side by side; a run without "
+        "--member then finds them trained, and reports and exports the ensemble)",
+    )
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--export", type=Path, default=None, help="models folder to write level.onnx and manifest into")
     args = parser.parse_args(argv)
+    if args.member is not None and not 0 <= args.member < args.members:
+        parser.error(f"--member must be 0 to {args.members - 1} (--members {args.members})")
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     torch.manual_seed(args.seed)
     run: Path = args.out
@@ -376,6 +388,9 @@ def main(argv: list[str] | None = None) -> int:
     held_out = ", ".join(f"{name} {len(part['x'])}" for name, part in tests.items())
     print(f"train strips {len(train_set['x'])}, held-out {held_out}", flush=True)
 
+    if args.member is not None:
+        train_member(args, args.member, run / f"member-{args.member}", train_set, test_set)
+        return 0
     members: list[nn.Module] = []
     history: list[dict[str, Any]] = []
     for member in range(args.members):
