@@ -107,7 +107,7 @@ vision-data: venv
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level --count 600 --workers 2
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level-cell --count 1000 --seed 9000 --workers 2 \
 		--vessels Gibco_500mL,Cell_Flask_160mL --elevation-deg 40,50 --distance-m 0.25,0.35
-	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level-twin --count 500 --seed 12000 --workers 2 \
+	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level-twin --count 200 --seed 12000 --workers 2 \
 		--spp 8 --vessels Gibco_500mL,Cell_Flask_160mL --elevation-deg 42,48 --distance-m 0.27,0.33 \
 		--azimuth-deg "160,200;250,290"
 

@@ -11,7 +11,7 @@ from seed ``base_seed + i`` by :func:`labpour.render.render_container_view`. Sam
 
 ``--vessels``, ``--elevation-deg`` and ``--distance-m`` render a set for one cell's camera instead: its
 containers, from its mount; ``--azimuth-deg`` from the sides it sees them (``make vision-data`` adds 1,000
-views of the cell's media bottle and flask from 40–50° at 0.25–0.35 m in ``var/vision/level-cell``, and 500
+views of the cell's media bottle and flask from 40–50° at 0.25–0.35 m in ``var/vision/level-cell``, and 200
 from the camera's two sides in ``var/vision/level-twin``).
 
 Each sample is three small files: ``NNNNNN.png`` (RGB), ``NNNNNN.npz`` (bit-packed ground-truth masks
