@@ -295,11 +295,16 @@ def gaussian_rows(axis: FloatArray, centres: FloatArray) -> FloatArray:
         return np.asarray(np.exp(-0.5 * (axis[:, None] - centres[None, :]) ** 2))
     step = float(axis[-1] - axis[0]) / (len(axis) - 1)
     z = axis[::ANCHOR_ROWS, None] - centres[None, :]
+    power, ratio = np.exp(-0.5 * z * z), np.exp(-step * z)
+    row_factor = np.exp(-0.5 * (step * np.arange(ANCHOR_ROWS)) ** 2)
     rows = np.empty((len(z), ANCHOR_ROWS, len(centres)))
-    rows[:, 0, :] = np.exp(-0.5 * z * z)
-    rows[:, 1:, :] = np.exp(-step * z)[:, None, :]
-    np.multiply.accumulate(rows, axis=1, out=rows)  # the anchor's value times the ratio's powers
-    rows *= np.exp(-0.5 * (step * np.arange(ANCHOR_ROWS)) ** 2)[None, :, None]
+    # Row j after each anchor: the anchor's value times the ratio j times, then times the row's factor; only the
+    # anchors that have a row j on the axis (the last one may have fewer rows than ANCHOR_ROWS).
+    for j in range(ANCHOR_ROWS):
+        anchors = (len(axis) - j + ANCHOR_ROWS - 1) // ANCHOR_ROWS
+        if j:
+            power = power[:anchors] * ratio[:anchors]
+        np.multiply(power[:anchors], row_factor[j], out=rows[:anchors, j, :])
     return rows.reshape(-1, len(centres))[: len(axis)]
 
 
