@@ -201,3 +201,17 @@ def test_a_plan_is_evaluated_from_its_start_volume_to_the_last_bit_as_row_by_row
         for a, h in zip(rng.uniform(15, 95, 30), rng.uniform(0.1, 1.9, 30), strict=True):
             recv, spill = m.predict(start, np.array([a]), np.array([h]))
             assert section.at(float(a), float(h)) == (float(recv[0]), float(spill[0]))
+
+
+def test_a_plans_estimate_is_within_its_bound_of_the_exact_evaluation():
+    # the refinement lets the estimate decide every comparison its bound can: a bound it exceeds would move plans
+    for m in (PairModel(make_slice(n=150, seed=2, noise=0.5)), PairModel(make_slice(n=80, seed=4, noise=2.0))):
+        rng = np.random.default_rng(3)
+        poured, spill = m.estimate_error  # through the clipping: the spill off by both, the received volume by three
+        spilled_bound, received_bound = poured + spill, 2 * poured + spill
+        for start in (*rng.uniform(float(m.box.low[0]), float(m.box.high[0]), 5), float(m.box.high[0])):
+            section = m.section(float(start))
+            lo, hi = m.box.low, m.box.high
+            for a, h in zip(rng.uniform(lo[1] - 2, hi[1] + 2, 200), rng.uniform(lo[2] - 0.1, hi[2] + 0.1, 200), strict=True):
+                (recv, spill), (recv_exact, spill_exact) = section.estimate(float(a), float(h)), section.at(float(a), float(h))
+                assert abs(recv - recv_exact) <= received_bound and abs(spill - spill_exact) <= spilled_bound

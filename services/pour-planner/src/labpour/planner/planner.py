@@ -17,7 +17,15 @@ from numpy.typing import NDArray
 
 from labpour.planner.pool import Pool, PoolSlice
 from labpour.planner.simplex import minimize_bounded
-from labpour.planner.surface import KNOTS, Box, MonotoneSurface, ResidualCorrection, StaticPour
+from labpour.planner.surface import (
+    CORRECTION_FADE_WEIGHT,
+    KNOTS,
+    Box,
+    MonotoneSurface,
+    ResidualCorrection,
+    SectionForms,
+    StaticPour,
+)
 
 FloatArray = NDArray[np.float64]
 SPILL_WEIGHT = 0.3
@@ -120,10 +128,14 @@ class PairModel:
         received = poured + spilled
         return 4.0 * (received + SPILL_WEIGHT * spilled + (SPILL_PENALTY * spilled if spill_limited else 0.0))
 
-    def forms_from(self, start: float) -> FloatArray:
-        """(angle terms, 2 · hold terms): the poured and the spill surface from ``start`` as bilinear forms of the
-        angle and hold bases (``MonotoneSurface.from_start``), side by side."""
-        return np.hstack([surf.from_start(start, self.angle_terms) for surf in (self.poured, self.spill)])
+    def surface_forms(self, start: float) -> list[FloatArray]:
+        """The poured and the spill surface from ``start`` as (angle terms, hold terms) bilinear forms of the angle
+        and hold bases (``MonotoneSurface.from_start``)."""
+        return [surf.from_start(start, self.angle_terms) for surf in (self.poured, self.spill)]
+
+    def forms_from(self, start: float, forms: list[FloatArray] | None = None) -> FloatArray:
+        """(angle terms, 2 · hold terms): ``surface_forms`` side by side."""
+        return np.hstack(self.surface_forms(start) if forms is None else forms)
 
     def grid_angle_basis(self, start: float) -> FloatArray:
         """(grid angles, angle terms) ``MonotoneSurface.angle_basis`` of the basis surface on the grid's angles; their
@@ -162,15 +174,18 @@ class PairModel:
         x = np.column_stack([np.full(np.size(angle), start), np.ravel(angle), np.ravel(hold)])
         return self.predict_rows(x)
 
-    def section(self, start: float) -> StartSection:
-        """Everything a plan from ``start`` evaluates, fixed for that start volume."""
-        return StartSection(self, start)
+    def section(self, start: float, forms: list[FloatArray] | None = None) -> StartSection:
+        """Everything a plan from ``start`` evaluates, fixed for that start volume (``forms``: ``surface_forms``,
+        where the caller has them)."""
+        return StartSection(self, start, forms)
 
-    def planning_grid(self, start: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    def planning_grid(
+        self, start: float, forms: list[FloatArray] | None = None
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """(angles, holds, received, spilled), ravelled, on the planning grid over the covered angle/hold box: the
         surfaces as the grid's angle basis × their forms from ``start`` × its hold basis, and the correction
         (``ResidualCorrection.on_grid``)."""
-        by_angle = self.grid_angle_basis(start) @ self.forms_from(start)  # (angles, surface × hold terms)
+        by_angle = self.grid_angle_basis(start) @ self.forms_from(start, forms)  # (angles, surface × hold terms)
         surfaces = (by_angle.reshape(2 * GRID_ANGLES, -1) @ self.grid_hold_basis.T).reshape(GRID_ANGLES, 2, GRID_HOLDS)
         correction = self.correction.on_grid(start, self.angle_axis, self.hold_axis, self.grid_level_weights)
         poured, spill = (surfaces[:, k, :].ravel() + correction[:, k] for k in (0, 1))
@@ -267,7 +282,8 @@ class PairModel:
         self.check_start(start)
         a_lo, a_hi = float(self.box.low[1]), float(self.box.high[1])
         h_lo, h_hi = float(self.box.low[2]), float(self.box.high[2])
-        angles, holds, recv, spill = self.planning_grid(start)
+        forms = self.surface_forms(start)
+        angles, holds, recv, spill = self.planning_grid(start, forms)
         cost = np.abs(recv - target) + SPILL_WEIGHT * spill
         feasible = np.ones_like(cost, dtype=bool) if max_spill is None else spill <= max_spill
         if not feasible.any():
@@ -296,7 +312,7 @@ class PairModel:
         best = int(np.argmin(np.where(feasible, cost, np.inf)))
         a0, h0 = float(angles[best]), float(holds[best])
 
-        section = self.section(start)
+        section = self.section(start, forms)
 
         def plan_cost(r: float, s: float) -> float:
             pen = 0.0 if max_spill is None else max(0.0, s - max_spill) * SPILL_PENALTY
@@ -369,9 +385,11 @@ class StartSection:
     points a rounding apart (a different last bit there takes it down another path), so each is the row-by-row
     evaluation's arithmetic: the same products in the same order, the same matrix products. Fixed for the start:
     the surfaces' start factors and the correction's onset (``ResidualCorrection.at_start``); per point the bases
-    are plain floats and the features three products of small arrays."""
+    are plain floats and the features three products of small arrays. ``estimate`` is within a bound of it
+    (``PairModel.estimate_error``) for a fraction of the cost: one product for the kernel and both surfaces."""
 
-    def __init__(self, model: PairModel, start: float) -> None:
+    def __init__(self, model: PairModel, start: float, forms: list[FloatArray] | None = None) -> None:
+        """``forms``: ``model.surface_forms(start)``, where the caller has them."""
         self.start = start
         self.min_spill_share = model.min_spill_share
         self.correction_at = model.correction.at_start(start)
@@ -386,13 +404,22 @@ class StartSection:
             [float(v) for v in basis.box.low],
             [float(v) for v in basis.unit_span],
         )
-        self.correction_estimate = model.correction.estimate_at_start(start)
         self._exact: dict[tuple[float, float], tuple[float, float]] = {}
-        forms = model.forms_from(start)  # (angle terms, poured and spill × hold terms)
-        self.forms_by_hold = np.ascontiguousarray(
-            forms.reshape(forms.shape[0], 2, -1).transpose(2, 1, 0).reshape(forms.shape[1] // 2, -1)
-        )
-        self.angle_terms = model.angle_terms
+        # The estimate: the correction's kernel (ResidualCorrection.estimate_at_start) and the surfaces (SectionForms)
+        # in one product, of their rows side by side with one vector: the kernel's weights, then a block of terms
+        # per cell of the surfaces, zero but for the point's cell.
+        self.kernel = kernel = model.correction.estimate_at_start(start)
+        self.forms = SectionForms(model.surface_forms(start) if forms is None else forms, self.knots)
+        pours = kernel.exponent_rows.shape[1]
+        sums, surfaces = kernel.sums_of.shape[0], self.forms.coefficients.shape[0]
+        self.estimate_rows = np.zeros((sums + surfaces, pours + self.forms.coefficients.shape[1]))
+        self.estimate_rows[:sums, :pours] = kernel.sums_of
+        self.estimate_rows[sums:, pours:] = self.forms.coefficients
+        self.estimate_vector = np.zeros(self.estimate_rows.shape[1])
+        self.kernel_weights = self.estimate_vector[:pours]
+        width = self.forms.width
+        self.cell_terms = [self.estimate_vector[pours + c * width : pours + (c + 1) * width] for c in range(KNOTS * KNOTS)]
+        self.cell = 0
         width = len(basis.column_bases()[0])
         # (coefficients, scale, columns among the basis surface's features or None for all of them) of each surface
         self.surfaces = [
@@ -434,16 +461,23 @@ class StartSection:
         return self._received_spilled(poured, spill)
 
     def estimate(self, angle: float, hold: float) -> tuple[float, float]:
-        """``at`` within ``PairModel.estimate_error`` (of the poured and spilled volume), at half its cost: the
-        surfaces as their bilinear forms from the start between the point's angle and hold bases, and the
-        correction's ``estimate_at_start``."""
-        kernel = self.correction_estimate
-        # one array for the bases and the kernel's query
-        values = np.array([*self.bases(angle, hold), *kernel.query(angle, hold)])
-        n, m = self.angle_terms, self.angle_terms + 1 + KNOTS
-        poured_surface, spill_surface = ((values[n:m] @ self.forms_by_hold).reshape(2, n) @ values[:n]).tolist()
-        correction = kernel.of_query(values[m:])
-        return self._received_spilled(poured_surface + correction[0], spill_surface + correction[1])
+        """``at`` within ``PairModel.estimate_error`` (of the poured and spilled volume), at a fraction of its cost:
+        the surfaces as ``SectionForms``, the correction as ``ResidualCorrection.estimate_at_start``."""
+        self.kernel.weights(angle, hold, out=self.kernel_weights)
+        u_angle = (angle - self.angle_low) / self.angle_span
+        u_hold = (hold - self.hold_low) / self.hold_span
+        cell, terms = self.forms.terms(
+            self.excess_at(self.start, angle) / self.scale,
+            0.0 if u_angle < 0.0 else (1.0 if u_angle > 1.0 else u_angle),
+            0.0 if u_hold < 0.0 else (1.0 if u_hold > 1.0 else u_hold),
+        )
+        if cell != self.cell:
+            self.cell_terms[self.cell].fill(0.0)
+            self.cell = cell
+        self.cell_terms[cell][:] = terms
+        poured_total, spill_total, weight, poured, spill = (self.estimate_rows @ self.estimate_vector).tolist()
+        weight += CORRECTION_FADE_WEIGHT
+        return self._received_spilled(poured + poured_total / weight, spill + spill_total / weight)
 
     def _received_spilled(self, poured: float, spill: float) -> tuple[float, float]:
         """``PairModel._corrected`` of one point: ``min(max(...))`` written out."""

@@ -251,6 +251,65 @@ class MonotoneSurface:
         return features @ self.fitted_coef() * self.scale
 
 
+@functools.cache
+def _segment_monomials(n_hinges: int) -> FloatArray:
+    """(angle segments, monomials, angle terms): which angle basis functions (``MonotoneSurface._angle_basis``) each
+    of ``SectionForms``'s monomials (1, s, s · g, g, the hinges) collects within angle segment k: the ramps below k
+    are 1 there, ramp k is g."""
+    out = np.zeros((KNOTS, 4 + n_hinges, _HINGE + n_hinges))
+    for k in range(KNOTS):
+        out[k, 0, [0, *(_RA + m for m in range(k))]] = 1.0
+        out[k, 1, [_S, *(_SRA + m for m in range(k))]] = 1.0
+        out[k, 2, _SRA + k] = 1.0
+        out[k, 3, _RA + k] = 1.0
+        out[k, 4:, _HINGE:] = np.eye(n_hinges)
+    return out
+
+
+class SectionForms:
+    """Surfaces from one start volume at single points, as ``angle_basis @ form @ hold_basis``
+    (``MonotoneSurface.from_start``) in a few products instead of the whole bilinear form.
+
+    Within a segment of the angle ramps (``u`` between ``k / KNOTS`` and ``(k + 1) / KNOTS``) the ramps below
+    ``k`` are 1, ramp ``k`` is ``g = u · KNOTS - k`` and the ones above are 0, and likewise in hold (segment ``j``,
+    fraction ``f``): there a surface is ``Σ m · base_m + f · Σ m · slope_m`` over the monomials ``m`` = (1, s,
+    s · g, g, the hinges of s), ``base`` and ``slope`` the form's entries summed for the cell (k, j), fixed for the
+    start. ``terms`` gives a point's cell and its values ``m`` and ``f · m``; ``coefficients`` has each cell's
+    ``base`` and ``slope`` in that order, one row per surface. The same terms as the bilinear form's, grouped:
+    each meets fewer than 64 roundings, and the ramps differ from ``clip((u - k / KNOTS) · KNOTS, 0, 1)`` by a few
+    units in the last place, so a value is within ``PairModel.estimate_error``'s allowance (128 units of the
+    coefficients' sum) of the row's exact one."""
+
+    def __init__(self, forms: list[FloatArray], knots: list[float]) -> None:
+        """``forms``: each surface's (angle terms, 1 + KNOTS) form from the start; ``knots``: the hinges of s."""
+        self.knots = knots
+        self.monomials = 4 + len(knots)
+        self.width = 2 * self.monomials  # of a cell's terms
+        stacked = np.stack([f[: _HINGE + len(knots)] for f in forms], axis=1)  # (angle terms, surfaces, hold terms)
+        # (angle segments, surfaces, hold terms, monomials): the form's rows each monomial collects
+        by_monomial = np.einsum("kma,ash->kshm", _segment_monomials(len(knots)), stacked)
+        bases = np.cumsum(by_monomial, axis=2)[:, :, :KNOTS]  # hold segment j: hold terms 0 to j
+        slopes = by_monomial[:, :, 1:]  # hold segment j: its ramp's term
+        cells = np.stack([bases, slopes], axis=3)  # (angle segment k, surfaces, hold segment j, 2, monomials)
+        self.coefficients = cells.transpose(1, 0, 2, 3, 4).reshape(len(forms), -1)  # cell k · KNOTS + j
+
+    def terms(self, s: float, angle_unit: float, hold_unit: float) -> tuple[int, list[float]]:
+        """(cell, the values ``m`` and ``f · m``) of a point: s (the volume above the lip over the scale) and the
+        angle's and the hold's unit coordinates in the covered box, clipped to [0, 1]."""
+        k = min(int(angle_unit * KNOTS), KNOTS - 1)
+        g = angle_unit * KNOTS - k
+        j = min(int(hold_unit * KNOTS), KNOTS - 1)
+        f = hold_unit * KNOTS - j
+        monomials = [1.0, s, s * g, g, *[d if (d := s - knot) > 0.0 else 0.0 for knot in self.knots]]
+        return k * KNOTS + j, [*monomials, *[f * m for m in monomials]]
+
+    def __call__(self, s: float, angle_unit: float, hold_unit: float) -> list[float]:
+        """Each surface at a point (``terms``)."""
+        cell, values = self.terms(s, angle_unit, hold_unit)
+        block = self.coefficients[:, cell * self.width : (cell + 1) * self.width]
+        return list((block @ np.array(values)).tolist())
+
+
 @dataclass(frozen=True)
 class KernelEstimate:
     """The residual correction at single (angle, hold) points from one start volume, within
@@ -270,13 +329,14 @@ class KernelEstimate:
         q_angle, q_hold = (angle - self.onset_deg) / self.angle_width, hold / self.hold_width
         return [q_angle, q_hold, 1.0, -0.5 * (q_angle * q_angle + q_hold * q_hold)]
 
-    def of_query(self, query: FloatArray) -> list[float]:
-        """The correction (one value per residual column) at a point given by its ``query``."""
-        *totals, weight = (self.sums_of @ np.exp(query @ self.exponent_rows)).tolist()
-        return [t / (weight + CORRECTION_FADE_WEIGHT) for t in totals]
+    def weights(self, angle: float, hold: float, out: FloatArray) -> FloatArray:
+        """The pours' kernel weights at a point, written into ``out`` (one per pour)."""
+        return np.asarray(np.exp(np.dot(np.array(self.query(angle, hold)), self.exponent_rows, out=out), out=out))
 
     def __call__(self, angle: float, hold: float) -> list[float]:
-        return self.of_query(np.array(self.query(angle, hold)))
+        """The correction at a point, one value per residual column."""
+        *totals, weight = (self.sums_of @ self.weights(angle, hold, np.empty(self.exponent_rows.shape[1]))).tolist()
+        return [t / (weight + CORRECTION_FADE_WEIGHT) for t in totals]
 
 
 ANCHOR_ROWS = 16  # rows of an evenly spaced axis between two exact evaluations of a Gaussian factor
