@@ -57,17 +57,20 @@ def minimize_bounded(
     gap = 2.0 * margin  # two estimates within this of each other may be in either order
 
     def clip(p0: float, p1: float) -> list[float]:
-        return [min(max(p0, lo0), hi0), min(max(p1, lo1), hi1)]
+        # min(max(p, lo), hi) of each, written out (max keeps its first argument on a tie, min too)
+        p0 = lo0 if lo0 > p0 else p0
+        p1 = lo1 if lo1 > p1 else p1
+        return [hi0 if hi0 < p0 else p0, hi1 if hi1 < p1 else p1]
+
+    first = f if estimate is None else estimate
 
     def value(p: list[float]) -> _Value:
         nonlocal calls
         if calls >= max_calls:
             raise _Exhausted
         calls += 1
-        if estimate is None:
-            v = f(p[0], p[1])
-            return _Value(p, v, v)
-        return _Value(p, estimate(p[0], p[1]), None)
+        v = first(p[0], p[1])
+        return _Value(p, v, v if estimate is None else None)
 
     def exact(v: _Value) -> float:
         if v.exact is None:
