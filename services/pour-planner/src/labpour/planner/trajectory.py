@@ -97,31 +97,60 @@ def exit_point_in_base(start_tcp_pose: FloatArray, grip: GripGeometry, pour_dire
     return np.asarray(np.asarray(start_tcp_pose[:3], dtype=np.float64) + cor[0] * u + cor[1] * w)
 
 
+def rotvecs_of_quaternions(quaternions: FloatArray) -> FloatArray:
+    """(n, 3) rotation vectors of (n, 4) unit quaternions (x y z w), as ``Rotation.as_rotvec`` writes them: the
+    quaternion with w ≥ 0, the angle 2 atan2(|xyz|, w) in [0, π], and angle / sin(angle / 2) times xyz, its series
+    2 + angle² / 12 + 7 angle⁴ / 2880 below 1e-3."""
+    xyz, w = quaternions[:, :3], quaternions[:, 3]
+    angle = 2.0 * np.arctan2(np.sqrt(np.einsum("ij,ij->i", xyz, xyz)), np.abs(w))
+    square = angle * angle
+    series = 2.0 + square / 12.0 + 7.0 * square * square / 2880.0
+    scale = np.where(angle <= 1e-3, series, angle / np.sin(np.maximum(angle, 1e-3) / 2.0))
+    return np.asarray(np.where(w < 0.0, -scale, scale)[:, None] * xyz)
+
+
 @dataclass(frozen=True)
 class PourFrame:
     """What a pour's tool path takes from its start pose, grip and pour direction alone: the exit point, the
-    rotation axis, the tool's start orientation and its position from the exit point. The planner keeps one per
-    container and start pose (``PourFrame.of``): a plan only adds the angles over time."""
+    rotation axis, and the tool's position and orientation as functions of the turn θ. The planner keeps one per
+    container and start pose (``PourFrame.of``): a plan only adds the angles over time.
+
+    Turning by θ about the unit axis k through the exit point, the arm v (the tool centre point from the exit
+    point) becomes v cos θ + (k × v) sin θ + k (k · v)(1 - cos θ) (Rodrigues), so the position is
+    (1, cos θ, sin θ) times ``position_rows``; the orientation is the quaternion product of the turn
+    (k sin θ/2, cos θ/2) and the start's (q, w): (q cos θ/2 + (w k + k × q) sin θ/2, w cos θ/2 - (k · q) sin θ/2),
+    (cos θ/2, sin θ/2) times ``quaternion_rows``. For the few dozen angles of a plan these take a fraction of what
+    scipy's ``Rotation`` took to set up; ``tests/test_trajectory.py`` holds them to it."""
 
     start_tcp_pose: FloatArray  # (6,)
     exit_point: FloatArray  # (3,)
-    rotation_axis: FloatArray  # (3,)
-    start_rotation: Rotation
-    arm: FloatArray  # (3,) the tool centre point from the exit point at the start
+    rotation_axis: FloatArray  # (3,) unit
+    position_rows: FloatArray  # (3, 3): exit point + k (k · v), v - k (k · v), k × v
+    quaternion_rows: FloatArray  # (2, 4) x y z w: the start's quaternion, and (w k + k × q, -k · q)
 
     @classmethod
     def of(cls, start_tcp_pose: FloatArray, grip: GripGeometry, pour_direction_base: FloatArray) -> PourFrame:
         pose = np.asarray(start_tcp_pose, dtype=np.float64)
-        _, _, axis = pouring_frame(pour_direction_base)
+        _, _, k = pouring_frame(pour_direction_base)
         exit_point = exit_point_in_base(pose, grip, pour_direction_base)
-        return cls(pose, exit_point, axis, Rotation.from_rotvec(pose[3:6]), pose[:3] - exit_point)
+        arm = pose[:3] - exit_point
+        along = k * float(k @ arm)
+        start = Rotation.from_rotvec(pose[3:6]).as_quat()  # x y z w
+        q, w = start[:3], float(start[3])
+        return cls(
+            pose,
+            exit_point,
+            k,
+            np.array([exit_point + along, arm - along, np.cross(k, arm)]),
+            np.array([start, [*(w * k + np.cross(k, q)), -float(k @ q)]]),
+        )
 
     def path(self, profile: PourProfile, times: FloatArray) -> BasePath:
         """Tool poses at ``times``: the start pose rotated by θ(t) about the exit point's horizontal axis."""
         theta = profile.angle(times)
-        turns = Rotation.from_rotvec(theta[:, None] * self.rotation_axis[None, :])
-        positions = self.exit_point + turns.apply(self.arm)
-        orientations = (turns * self.start_rotation).as_rotvec()
+        positions = np.column_stack([np.ones(len(theta)), np.cos(theta), np.sin(theta)]) @ self.position_rows
+        quaternions = np.column_stack([np.cos(theta / 2.0), np.sin(theta / 2.0)]) @ self.quaternion_rows
+        orientations = rotvecs_of_quaternions(quaternions)
         return BasePath(
             np.asarray(times, dtype=np.float64), theta, np.hstack([positions, orientations]), self.exit_point, self.rotation_axis
         )
