@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from labpour.planner.trajectory import (
     GripGeometry,
@@ -88,3 +89,24 @@ def test_urscript_has_timed_moves_and_the_hold():
     # one approach move plus one per segment, less the hold segment
     assert len(moves) == 1 + (len(path.t_s) - 1) - 1
     assert script.rstrip().endswith("labpour_pour()")
+
+
+def test_tool_poses_are_the_start_pose_turned_as_scipy_turns_it():
+    # the path's explicit formulas against scipy's Rotation: random start poses (small and large rotation vectors,
+    # some near a half turn), pour directions and profiles
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        rotvec = rng.normal(size=3)
+        rotvec *= rng.choice([1e-7, 0.3, 2.0, math.pi - 1e-6]) / np.linalg.norm(rotvec)
+        start = np.concatenate([rng.uniform(-0.4, 0.4, 3), rotvec])
+        direction = np.array([*rng.normal(size=2), 0.0])
+        p = PourProfile(math.radians(rng.uniform(5, 30)), math.radians(rng.uniform(1, 175)), rng.uniform(0, 3))
+        path = base_path(start, BOTTLE, p, p.waypoint_times(), direction)
+        turns = Rotation.from_rotvec(path.angle_rad[:, None] * path.rotation_axis[None, :])
+        positions = path.exit_point + turns.apply(start[:3] - path.exit_point)
+        orientations = turns * Rotation.from_rotvec(start[3:])
+        assert np.allclose(path.tcp_poses[:, :3], positions, rtol=0, atol=1e-12)
+        # the same orientation (a half turn has two rotation vectors), and as_rotvec's where it is unique
+        assert np.allclose((Rotation.from_rotvec(path.tcp_poses[:, 3:]) * orientations.inv()).magnitude(), 0, atol=1e-9)
+        unique = orientations.magnitude() < math.pi - 1e-6
+        assert np.allclose(path.tcp_poses[unique, 3:], orientations.as_rotvec()[unique], rtol=0, atol=1e-12)
