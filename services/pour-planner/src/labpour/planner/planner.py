@@ -417,8 +417,11 @@ class StartSection:
         self.estimate_rows[sums:, pours:] = self.forms.coefficients
         self.estimate_vector = np.zeros(self.estimate_rows.shape[1])
         self.kernel_weights = self.estimate_vector[:pours]
-        width = self.forms.width
-        self.cell_terms = [self.estimate_vector[pours + c * width : pours + (c + 1) * width] for c in range(KNOTS * KNOTS)]
+        self.kernel_query = np.zeros(4)
+        cell_columns = self.forms.monomials
+        self.cell_terms = [
+            self.estimate_vector[pours + c * cell_columns : pours + (c + 1) * cell_columns] for c in range(KNOTS * KNOTS)
+        ]
         self.cell = 0
         width = len(basis.column_bases()[0])
         # (coefficients, scale, columns among the basis surface's features or None for all of them) of each surface
@@ -463,10 +466,10 @@ class StartSection:
     def estimate(self, angle: float, hold: float) -> tuple[float, float]:
         """``at`` within ``PairModel.estimate_error`` (of the poured and spilled volume), at a fraction of its cost:
         the surfaces as ``SectionForms``, the correction as ``ResidualCorrection.estimate_at_start``."""
-        self.kernel.weights(angle, hold, out=self.kernel_weights)
+        self.kernel.weights(angle, hold, self.kernel_weights, self.kernel_query)
         u_angle = (angle - self.angle_low) / self.angle_span
         u_hold = (hold - self.hold_low) / self.hold_span
-        cell, terms = self.forms.terms(
+        cell, f, monomials = self.forms.terms(
             self.excess_at(self.start, angle) / self.scale,
             0.0 if u_angle < 0.0 else (1.0 if u_angle > 1.0 else u_angle),
             0.0 if u_hold < 0.0 else (1.0 if u_hold > 1.0 else u_hold),
@@ -474,10 +477,15 @@ class StartSection:
         if cell != self.cell:
             self.cell_terms[self.cell].fill(0.0)
             self.cell = cell
-        self.cell_terms[cell][:] = terms
-        poured_total, spill_total, weight, poured, spill = (self.estimate_rows @ self.estimate_vector).tolist()
+        self.cell_terms[cell][:] = monomials
+        # the correction's sums and weight, then each surface's base and slope (SectionForms)
+        poured_total, spill_total, weight, poured, spill, poured_slope, spill_slope = (
+            self.estimate_rows @ self.estimate_vector
+        ).tolist()
         weight += CORRECTION_FADE_WEIGHT
-        return self._received_spilled(poured + poured_total / weight, spill + spill_total / weight)
+        return self._received_spilled(
+            poured + f * poured_slope + poured_total / weight, spill + f * spill_slope + spill_total / weight
+        )
 
     def _received_spilled(self, poured: float, spill: float) -> tuple[float, float]:
         """``PairModel._corrected`` of one point: ``min(max(...))`` written out."""

@@ -274,8 +274,8 @@ class SectionForms:
     ``k`` are 1, ramp ``k`` is ``g = u · KNOTS - k`` and the ones above are 0, and likewise in hold (segment ``j``,
     fraction ``f``): there a surface is ``Σ m · base_m + f · Σ m · slope_m`` over the monomials ``m`` = (1, s,
     s · g, g, the hinges of s), ``base`` and ``slope`` the form's entries summed for the cell (k, j), fixed for the
-    start. ``terms`` gives a point's cell and its values ``m`` and ``f · m``; ``coefficients`` has each cell's
-    ``base`` and ``slope`` in that order, one row per surface. The same terms as the bilinear form's, grouped:
+    start. ``terms`` gives a point's cell, ``f`` and monomials; ``coefficients`` has a block of columns per cell and
+    a row per surface for ``base`` and then one per surface for ``slope``. The same terms as the bilinear form's, grouped:
     each meets fewer than 64 roundings, and the ramps differ from ``clip((u - k / KNOTS) · KNOTS, 0, 1)`` by a few
     units in the last place, so a value is within ``PairModel.estimate_error``'s allowance (128 units of the
     coefficients' sum) of the row's exact one."""
@@ -283,31 +283,31 @@ class SectionForms:
     def __init__(self, forms: list[FloatArray], knots: list[float]) -> None:
         """``forms``: each surface's (angle terms, 1 + KNOTS) form from the start; ``knots``: the hinges of s."""
         self.knots = knots
-        self.monomials = 4 + len(knots)
-        self.width = 2 * self.monomials  # of a cell's terms
+        self.monomials = 4 + len(knots)  # a cell's columns
         stacked = np.stack([f[: _HINGE + len(knots)] for f in forms], axis=1)  # (angle terms, surfaces, hold terms)
         # (angle segments, surfaces, hold terms, monomials): the form's rows each monomial collects
         by_monomial = np.einsum("kma,ash->kshm", _segment_monomials(len(knots)), stacked)
         bases = np.cumsum(by_monomial, axis=2)[:, :, :KNOTS]  # hold segment j: hold terms 0 to j
         slopes = by_monomial[:, :, 1:]  # hold segment j: its ramp's term
-        cells = np.stack([bases, slopes], axis=3)  # (angle segment k, surfaces, hold segment j, 2, monomials)
-        self.coefficients = cells.transpose(1, 0, 2, 3, 4).reshape(len(forms), -1)  # cell k · KNOTS + j
+        cells = np.stack([bases, slopes])  # (base or slope, angle segment k, surfaces, hold segment j, monomials)
+        # rows: each surface's base, then each one's slope; columns: cell k · KNOTS + j, its monomials
+        self.coefficients = cells.transpose(0, 2, 1, 3, 4).reshape(2 * len(forms), -1)
 
-    def terms(self, s: float, angle_unit: float, hold_unit: float) -> tuple[int, list[float]]:
-        """(cell, the values ``m`` and ``f · m``) of a point: s (the volume above the lip over the scale) and the
-        angle's and the hold's unit coordinates in the covered box, clipped to [0, 1]."""
+    def terms(self, s: float, angle_unit: float, hold_unit: float) -> tuple[int, float, list[float]]:
+        """(cell, f, monomials) of a point: s (the volume above the lip over the scale) and the angle's and the
+        hold's unit coordinates in the covered box, clipped to [0, 1]."""
         k = min(int(angle_unit * KNOTS), KNOTS - 1)
         g = angle_unit * KNOTS - k
         j = min(int(hold_unit * KNOTS), KNOTS - 1)
-        f = hold_unit * KNOTS - j
-        monomials = [1.0, s, s * g, g, *[d if (d := s - knot) > 0.0 else 0.0 for knot in self.knots]]
-        return k * KNOTS + j, [*monomials, *[f * m for m in monomials]]
+        return k * KNOTS + j, hold_unit * KNOTS - j, [1.0, s, s * g, g, *[d if (d := s - x) > 0.0 else 0.0 for x in self.knots]]
 
     def __call__(self, s: float, angle_unit: float, hold_unit: float) -> list[float]:
-        """Each surface at a point (``terms``)."""
-        cell, values = self.terms(s, angle_unit, hold_unit)
-        block = self.coefficients[:, cell * self.width : (cell + 1) * self.width]
-        return list((block @ np.array(values)).tolist())
+        """Each surface at a point: ``base + f · slope`` of its cell's columns times the monomials."""
+        cell, f, monomials = self.terms(s, angle_unit, hold_unit)
+        block = self.coefficients[:, cell * self.monomials : (cell + 1) * self.monomials]
+        values = (block @ np.array(monomials)).tolist()
+        surfaces = len(values) // 2
+        return [b + f * d for b, d in zip(values[:surfaces], values[surfaces:], strict=True)]
 
 
 @dataclass(frozen=True)
@@ -329,9 +329,15 @@ class KernelEstimate:
         q_angle, q_hold = (angle - self.onset_deg) / self.angle_width, hold / self.hold_width
         return [q_angle, q_hold, 1.0, -0.5 * (q_angle * q_angle + q_hold * q_hold)]
 
-    def weights(self, angle: float, hold: float, out: FloatArray) -> FloatArray:
-        """The pours' kernel weights at a point, written into ``out`` (one per pour)."""
-        return np.asarray(np.exp(np.dot(np.array(self.query(angle, hold)), self.exponent_rows, out=out), out=out))
+    def weights(self, angle: float, hold: float, out: FloatArray, query: FloatArray | None = None) -> FloatArray:
+        """The pours' kernel weights at a point, written into ``out`` (one per pour); ``query``, where given, is
+        where the query is written (four values)."""
+        values = self.query(angle, hold)
+        if query is None:
+            query = np.array(values)
+        else:
+            query[0], query[1], query[2], query[3] = values
+        return np.asarray(np.exp(np.dot(query, self.exponent_rows, out=out), out=out))
 
     def __call__(self, angle: float, hold: float) -> list[float]:
         """The correction at a point, one value per residual column."""
