@@ -284,9 +284,11 @@ class SectionForms:
         """``forms``: each surface's (angle terms, 1 + KNOTS) form from the start; ``knots``: the hinges of s."""
         self.knots = knots
         self.monomials = 4 + len(knots)  # a cell's columns
-        stacked = np.stack([f[: _HINGE + len(knots)] for f in forms], axis=1)  # (angle terms, surfaces, hold terms)
+        angle_terms, hold_terms = _HINGE + len(knots), 1 + KNOTS
+        stacked = np.hstack([f[:angle_terms] for f in forms])  # (angle terms, surfaces × hold terms)
         # (angle segments, surfaces, hold terms, monomials): the form's rows each monomial collects
-        by_monomial = np.einsum("kma,ash->kshm", _segment_monomials(len(knots)), stacked)
+        collected = _segment_monomials(len(knots)).reshape(-1, angle_terms) @ stacked
+        by_monomial = collected.reshape(KNOTS, self.monomials, len(forms), hold_terms).transpose(0, 2, 3, 1)
         bases = np.cumsum(by_monomial, axis=2)[:, :, :KNOTS]  # hold segment j: hold terms 0 to j
         slopes = by_monomial[:, :, 1:]  # hold segment j: its ramp's term
         cells = np.stack([bases, slopes])  # (base or slope, angle segment k, surfaces, hold segment j, monomials)
@@ -404,6 +406,10 @@ class ResidualCorrection:
         # residual sums.
         residuals_ones = np.column_stack([self.residuals, np.ones(len(self.points))])
         self._residuals_ones_t = np.ascontiguousarray(residuals_ones.T)
+        # KernelEstimate's exponent rows but the one that depends on the start volume (estimate_at_start)
+        angle, hold = self.points[:, 1], self.points[:, 2]
+        self._exponent_rows = np.vstack([angle, hold, np.zeros(len(angle)), np.ones(len(angle))])
+        self._angle_hold_sq = angle * angle + hold * hold
         # The pours grouped by hold time (the pool simulates a few holds, a similar number of pours each): on a grid
         # the kernel's factor in hold is then one per group, not one per pour. Each group is padded to the largest
         # with pours of no weight, so that the groups' sums are one batch of products.
@@ -470,8 +476,8 @@ class ResidualCorrection:
 
     def estimate_at_start(self, start: float) -> KernelEstimate:
         """``at_start`` within ``estimate_error`` of it, cheaper (``KernelEstimate``)."""
-        ps, pa, ph = self.points[:, 0], self.points[:, 1], self.points[:, 2]
-        exponent_rows = np.vstack([pa, ph, -0.5 * (pa * pa + ph * ph + (start / self.widths[0] - ps) ** 2), np.ones(len(pa))])
+        exponent_rows = self._exponent_rows.copy()
+        np.multiply(self._angle_hold_sq + (start / self.widths[0] - self.points[:, 0]) ** 2, -0.5, out=exponent_rows[2])
         return KernelEstimate(
             self.static.onset_deg(start), float(self.widths[1]), float(self.widths[2]), exponent_rows, self._residuals_ones_t
         )
