@@ -7,7 +7,10 @@ each start is timed from the spawn to the first ``GET /ready`` that answers 200 
 caches), and, in a separate fresh interpreter, the planner's build alone (``Planner(Pool.load(...))``). The last
 server then answers ``--n`` random requests per plannable pair, each planned by both methods one after the other,
 so that whatever else the machine does hits both alike; the lookup (a scan of the pool's rows, no model) is the
-baseline. Results: ``bench/results/planner_plan_latency[_LABEL].json`` and ``.md``, with date, commit and machine.
+baseline. Besides each request's wall time, the server's CPU time during it (its event loop's thread, where a plan
+runs, from ``/proc/PID/schedstat``; none where that is missing): on a shared machine the wall time grows with the
+load, the CPU time much less. Results: ``bench/results/planner_plan_latency[_LABEL].json`` and ``.md``, with date,
+commit and machine.
 """
 
 from __future__ import annotations
@@ -44,6 +47,14 @@ t1 = time.perf_counter()
 Planner(Pool.load(__import__("pathlib").Path(sys.argv[1])))
 print(t1 - t0, time.perf_counter() - t1)
 """
+
+
+def cpu_ns(pid: int) -> int | None:
+    """CPU time (ns) the main thread of process ``pid`` has run, or None where the kernel does not say."""
+    try:
+        return int(Path(f"/proc/{pid}/schedstat").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -106,7 +117,7 @@ class PlannerProcess:
             self.proc.wait()
 
 
-def latencies(url: str, n: int, seed: int) -> list[dict[str, Any]]:
+def latencies(url: str, n: int, seed: int, pid: int) -> list[dict[str, Any]]:
     rng = random.Random(seed)
     rows = []
     with httpx.Client(base_url=url, timeout=60) as client:
@@ -125,18 +136,21 @@ def latencies(url: str, n: int, seed: int) -> list[dict[str, Any]]:
                     }
                 )
             times: dict[str, list[float]] = {"surface": [], "lookup": []}
+            cpu: dict[str, list[float]] = {"surface": [], "lookup": []}
             planned = {"surface": 0, "lookup": 0}
             for i, body in enumerate(bodies):
                 for method in ("surface", "lookup"):
                     # the default method is the surface: its requests name no method, as a client's do
                     payload = body if method == "surface" else {**body, "method": "lookup"}
-                    t0 = time.perf_counter()
+                    c0, t0 = cpu_ns(pid), time.perf_counter()
                     resp = client.post("/plan-pour", json=payload)
-                    dt = (time.perf_counter() - t0) * 1000
+                    dt, c1 = (time.perf_counter() - t0) * 1000, cpu_ns(pid)
                     if resp.status_code not in (200, 422):
                         raise RuntimeError(f"{resp.status_code}: {resp.text[:300]}")
                     if i >= WARM_UP:
                         times[method].append(dt)
+                        if c0 is not None and c1 is not None:
+                            cpu[method].append((c1 - c0) / 1e6)
                         planned[method] += resp.status_code == 200
             for method, t in times.items():
                 rows.append(
@@ -148,6 +162,7 @@ def latencies(url: str, n: int, seed: int) -> list[dict[str, Any]]:
                         "p50_ms": round(percentile(t, 50), 3),
                         "p99_ms": round(percentile(t, 99), 3),
                         "mean_ms": round(statistics.fmean(t), 3),
+                        "server_cpu_ms_mean": round(statistics.fmean(cpu[method]), 3) if cpu[method] else None,
                     }
                 )
     return rows
@@ -167,14 +182,14 @@ def markdown(result: dict[str, Any]) -> str:
         f"- pool: {result['pool_hash']}; {result['n']} random requests per pair (targets 5-50 % of the start), "
         "each planned by both methods one after the other; lookup is the baseline",
         "",
-        "| pair | method | p50 ms | p99 ms | mean ms | planned | p50 / lookup's |",
-        "|---|---|---|---|---|---|---|",
+        "| pair | method | p50 ms | p99 ms | mean ms | planned | p50 / lookup's | server CPU ms (mean) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     base = {r["pair"]: r["p50_ms"] for r in result["latency"] if r["method"] == "lookup"}
     for r in result["latency"]:
         lines.append(
             f"| {r['pair']} | {r['method']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['mean_ms']:.2f} | "
-            f"{r['planned']}/{r['requests']} | {r['p50_ms'] / base[r['pair']]:.2f} |"
+            f"{r['planned']}/{r['requests']} | {r['p50_ms'] / base[r['pair']]:.2f} | {_cpu(r.get('server_cpu_ms_mean'))} |"
         )
     lines += [
         "",
@@ -186,6 +201,10 @@ def markdown(result: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _cpu(value: float | None) -> str:
+    return "–" if value is None else f"{value:.2f}"
 
 
 def main() -> None:
@@ -217,7 +236,7 @@ def main() -> None:
                 server.stop()
         try:
             result["pool_hash"] = httpx.get(f"{server.url}/pool").json()["pool_hash"]
-            result["latency"] = latencies(server.url, args.n, args.seed)
+            result["latency"] = latencies(server.url, args.n, args.seed, server.proc.pid)
         finally:
             server.stop()
     result["startup"] = {
