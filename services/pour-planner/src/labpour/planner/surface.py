@@ -251,6 +251,67 @@ class MonotoneSurface:
         return features @ self.fitted_coef() * self.scale
 
 
+@functools.cache
+def _segment_monomials(n_hinges: int) -> FloatArray:
+    """(angle segments, monomials, angle terms): which angle basis functions (``MonotoneSurface._angle_basis``) each
+    of ``SectionForms``'s monomials (1, s, s · g, g, the hinges) collects within angle segment k: the ramps below k
+    are 1 there, ramp k is g."""
+    out = np.zeros((KNOTS, 4 + n_hinges, _HINGE + n_hinges))
+    for k in range(KNOTS):
+        out[k, 0, [0, *(_RA + m for m in range(k))]] = 1.0
+        out[k, 1, [_S, *(_SRA + m for m in range(k))]] = 1.0
+        out[k, 2, _SRA + k] = 1.0
+        out[k, 3, _RA + k] = 1.0
+        out[k, 4:, _HINGE:] = np.eye(n_hinges)
+    return out
+
+
+class SectionForms:
+    """Surfaces from one start volume at single points, as ``angle_basis @ form @ hold_basis``
+    (``MonotoneSurface.from_start``) in a few products instead of the whole bilinear form.
+
+    Within a segment of the angle ramps (``u`` between ``k / KNOTS`` and ``(k + 1) / KNOTS``) the ramps below
+    ``k`` are 1, ramp ``k`` is ``g = u · KNOTS - k`` and the ones above are 0, and likewise in hold (segment ``j``,
+    fraction ``f``): there a surface is ``Σ m · base_m + f · Σ m · slope_m`` over the monomials ``m`` = (1, s,
+    s · g, g, the hinges of s), ``base`` and ``slope`` the form's entries summed for the cell (k, j), fixed for the
+    start. ``terms`` gives a point's cell, ``f`` and monomials; ``coefficients`` has a block of columns per cell and
+    a row per surface for ``base`` and then one per surface for ``slope``. The same terms as the bilinear form's, grouped:
+    each meets fewer than 64 roundings, and the ramps differ from ``clip((u - k / KNOTS) · KNOTS, 0, 1)`` by a few
+    units in the last place, so a value is within ``PairModel.estimate_error``'s allowance (128 units of the
+    coefficients' sum) of the row's exact one."""
+
+    def __init__(self, forms: list[FloatArray], knots: list[float]) -> None:
+        """``forms``: each surface's (angle terms, 1 + KNOTS) form from the start; ``knots``: the hinges of s."""
+        self.knots = knots
+        self.monomials = 4 + len(knots)  # a cell's columns
+        angle_terms, hold_terms = _HINGE + len(knots), 1 + KNOTS
+        stacked = np.hstack([f[:angle_terms] for f in forms])  # (angle terms, surfaces × hold terms)
+        # (angle segments, surfaces, hold terms, monomials): the form's rows each monomial collects
+        collected = _segment_monomials(len(knots)).reshape(-1, angle_terms) @ stacked
+        by_monomial = collected.reshape(KNOTS, self.monomials, len(forms), hold_terms).transpose(0, 2, 3, 1)
+        bases = np.cumsum(by_monomial, axis=2)[:, :, :KNOTS]  # hold segment j: hold terms 0 to j
+        slopes = by_monomial[:, :, 1:]  # hold segment j: its ramp's term
+        cells = np.stack([bases, slopes])  # (base or slope, angle segment k, surfaces, hold segment j, monomials)
+        # rows: each surface's base, then each one's slope; columns: cell k · KNOTS + j, its monomials
+        self.coefficients = cells.transpose(0, 2, 1, 3, 4).reshape(2 * len(forms), -1)
+
+    def terms(self, s: float, angle_unit: float, hold_unit: float) -> tuple[int, float, list[float]]:
+        """(cell, f, monomials) of a point: s (the volume above the lip over the scale) and the angle's and the
+        hold's unit coordinates in the covered box, clipped to [0, 1]."""
+        k = min(int(angle_unit * KNOTS), KNOTS - 1)
+        g = angle_unit * KNOTS - k
+        j = min(int(hold_unit * KNOTS), KNOTS - 1)
+        return k * KNOTS + j, hold_unit * KNOTS - j, [1.0, s, s * g, g, *[d if (d := s - x) > 0.0 else 0.0 for x in self.knots]]
+
+    def __call__(self, s: float, angle_unit: float, hold_unit: float) -> list[float]:
+        """Each surface at a point: ``base + f · slope`` of its cell's columns times the monomials."""
+        cell, f, monomials = self.terms(s, angle_unit, hold_unit)
+        block = self.coefficients[:, cell * self.monomials : (cell + 1) * self.monomials]
+        values = (block @ np.array(monomials)).tolist()
+        surfaces = len(values) // 2
+        return [b + f * d for b, d in zip(values[:surfaces], values[surfaces:], strict=True)]
+
+
 @dataclass(frozen=True)
 class KernelEstimate:
     """The residual correction at single (angle, hold) points from one start volume, within
@@ -270,13 +331,20 @@ class KernelEstimate:
         q_angle, q_hold = (angle - self.onset_deg) / self.angle_width, hold / self.hold_width
         return [q_angle, q_hold, 1.0, -0.5 * (q_angle * q_angle + q_hold * q_hold)]
 
-    def of_query(self, query: FloatArray) -> list[float]:
-        """The correction (one value per residual column) at a point given by its ``query``."""
-        *totals, weight = (self.sums_of @ np.exp(query @ self.exponent_rows)).tolist()
-        return [t / (weight + CORRECTION_FADE_WEIGHT) for t in totals]
+    def weights(self, angle: float, hold: float, out: FloatArray, query: FloatArray | None = None) -> FloatArray:
+        """The pours' kernel weights at a point, written into ``out`` (one per pour); ``query``, where given, is
+        where the query is written (four values)."""
+        values = self.query(angle, hold)
+        if query is None:
+            query = np.array(values)
+        else:
+            query[0], query[1], query[2], query[3] = values
+        return np.asarray(np.exp(np.dot(query, self.exponent_rows, out=out), out=out))
 
     def __call__(self, angle: float, hold: float) -> list[float]:
-        return self.of_query(np.array(self.query(angle, hold)))
+        """The correction at a point, one value per residual column."""
+        *totals, weight = (self.sums_of @ self.weights(angle, hold, np.empty(self.exponent_rows.shape[1]))).tolist()
+        return [t / (weight + CORRECTION_FADE_WEIGHT) for t in totals]
 
 
 ANCHOR_ROWS = 16  # rows of an evenly spaced axis between two exact evaluations of a Gaussian factor
@@ -295,11 +363,16 @@ def gaussian_rows(axis: FloatArray, centres: FloatArray) -> FloatArray:
         return np.asarray(np.exp(-0.5 * (axis[:, None] - centres[None, :]) ** 2))
     step = float(axis[-1] - axis[0]) / (len(axis) - 1)
     z = axis[::ANCHOR_ROWS, None] - centres[None, :]
+    power, ratio = np.exp(-0.5 * z * z), np.exp(-step * z)
+    row_factor = np.exp(-0.5 * (step * np.arange(ANCHOR_ROWS)) ** 2)
     rows = np.empty((len(z), ANCHOR_ROWS, len(centres)))
-    rows[:, 0, :] = np.exp(-0.5 * z * z)
-    rows[:, 1:, :] = np.exp(-step * z)[:, None, :]
-    np.multiply.accumulate(rows, axis=1, out=rows)  # the anchor's value times the ratio's powers
-    rows *= np.exp(-0.5 * (step * np.arange(ANCHOR_ROWS)) ** 2)[None, :, None]
+    # Row j after each anchor: the anchor's value times the ratio j times, then times the row's factor; only the
+    # anchors that have a row j on the axis (the last one may have fewer rows than ANCHOR_ROWS).
+    for j in range(ANCHOR_ROWS):
+        anchors = (len(axis) - j + ANCHOR_ROWS - 1) // ANCHOR_ROWS
+        if j:
+            power = power[:anchors] * ratio[:anchors]
+        np.multiply(power[:anchors], row_factor[j], out=rows[:anchors, j, :])
     return rows.reshape(-1, len(centres))[: len(axis)]
 
 
@@ -333,6 +406,10 @@ class ResidualCorrection:
         # residual sums.
         residuals_ones = np.column_stack([self.residuals, np.ones(len(self.points))])
         self._residuals_ones_t = np.ascontiguousarray(residuals_ones.T)
+        # KernelEstimate's exponent rows but the one that depends on the start volume (estimate_at_start)
+        angle, hold = self.points[:, 1], self.points[:, 2]
+        self._exponent_rows = np.vstack([angle, hold, np.zeros(len(angle)), np.ones(len(angle))])
+        self._angle_hold_sq = angle * angle + hold * hold
         # The pours grouped by hold time (the pool simulates a few holds, a similar number of pours each): on a grid
         # the kernel's factor in hold is then one per group, not one per pour. Each group is padded to the largest
         # with pours of no weight, so that the groups' sums are one batch of products.
@@ -399,8 +476,8 @@ class ResidualCorrection:
 
     def estimate_at_start(self, start: float) -> KernelEstimate:
         """``at_start`` within ``estimate_error`` of it, cheaper (``KernelEstimate``)."""
-        ps, pa, ph = self.points[:, 0], self.points[:, 1], self.points[:, 2]
-        exponent_rows = np.vstack([pa, ph, -0.5 * (pa * pa + ph * ph + (start / self.widths[0] - ps) ** 2), np.ones(len(pa))])
+        exponent_rows = self._exponent_rows.copy()
+        np.multiply(self._angle_hold_sq + (start / self.widths[0] - self.points[:, 0]) ** 2, -0.5, out=exponent_rows[2])
         return KernelEstimate(
             self.static.onset_deg(start), float(self.widths[1]), float(self.widths[2]), exponent_rows, self._residuals_ones_t
         )
