@@ -11,7 +11,15 @@ import pytest
 from fastapi.testclient import TestClient
 
 from labpour.core.containers import get_container
-from labpour.gateway.calibrate_pour import load_pool, replay_all, rmse, scene_of, simulated_rim_drop_m, trend_per_100ml
+from labpour.gateway.calibrate_pour import (
+    load_pool,
+    replay,
+    replay_all,
+    rmse,
+    scene_of,
+    simulated_rim_drop_m,
+    trend_per_100ml,
+)
 from labpour.gateway.pour import PourParameters, calibration
 
 from .conftest import pour_plan, run
@@ -162,6 +170,22 @@ def test_rows_replayed_in_processes_match_the_sequential_replay() -> None:
     with ProcessPoolExecutor(2) as executor:
         parallel = replay_all(pool, rows, params, executor)
     assert np.array_equal(parallel, replay_all(pool, rows, params))
+
+
+@pytest.mark.parametrize("container", POURERS)
+def test_pours_replayed_together_match_each_pour_stepped_alone(container: str) -> None:
+    """The pool is replayed all pours at once; each must come out as the twin's own step loop pours it alone:
+    the longest pour, the fullest and the emptiest start, with and without the calibration."""
+    pool = load_pool(POOL)
+    rows = [p for p in pool.pours if p.container == container]
+    by_length = sorted(rows, key=lambda p: 2 * p.stop_angle_deg / p.angular_speed_deg_s + p.hold_s)
+    by_start = sorted(rows, key=lambda p: p.start_volume_ml)
+    picked = list({p.row: p for p in (by_length[-1], by_start[0], by_start[-1])}.values())
+    for params in (PourParameters.nominal(container), PourParameters()):
+        alone = np.array([[r.left_ml, r.received_ml] for r in (replay(p, params, *scene_of(pool, p)) for p in picked)])
+        together = replay_all(pool, picked, params)
+        assert together[:, 0].max() > 1.0  # they pour
+        np.testing.assert_allclose(together, alone, rtol=1e-9, atol=1e-9)
 
 
 def test_containers_not_refitted_keep_their_calibration_evaluated_on_the_new_pool() -> None:

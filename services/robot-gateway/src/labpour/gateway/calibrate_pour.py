@@ -36,7 +36,7 @@ from scipy.optimize import minimize
 from labpour.core.containers import get_container, tilt_rotation
 from labpour.core.containers.pour_scene import SIM_CLEARANCE_M, SIM_WALL_FACTOR, receiver_rim_drop_m
 from labpour.core.contracts.planner import PourProfile
-from labpour.gateway.pour import PourModel, PourParameters
+from labpour.gateway.pour import TILT_STEP, PourModel, PourParameters
 
 REPLAY_DT_S = 0.002  # the twin's controller step
 REPLAY_AFTER_S = 1.0  # simulated time after the rotation back ends (the liquid has receded from the lip)
@@ -54,6 +54,7 @@ FITTED = tuple(BOUNDS)
 MAX_EVALUATIONS = 100
 MAX_FLOW_EVALUATIONS = 60
 FLOW_FIT_MAX_LEFT_ML = 100.0
+REPLAY_BLOCK_STEPS = 256  # steps whose tilt-only quantities are computed at once when pours are replayed together
 REPLAY_CHUNKS = 8  # interleaved row chunks per replay when processes share it (rows differ in cost)
 DEFAULT_OUT = Path("services/robot-gateway/reports/pour_calibration")
 CALIBRATION_FILE = Path(__file__).parent / "data" / "pour_calibration.toml"
@@ -151,13 +152,14 @@ def replay(pour: PoolPour, params: PourParameters, rim_drop_m: float, landing_of
     pour_dir = np.array([1.0, 0.0, 0.0])
     profile = PourProfile.from_degrees(pour.angular_speed_deg_s, pour.stop_angle_deg, pour.hold_s)
     end = profile.duration_s + REPLAY_AFTER_S
+    radius = receiver.opening.radius
     volume, left, received = pour.start_volume_ml, 0.0, 0.0
     for k in range(int(math.ceil(end / REPLAY_DT_S))):
         tilt = tilt0 + float(profile.angle((k + 0.5) * REPLAY_DT_S))
         if volume <= model.retained_ml(tilt):
             continue
         exit_world = tilt_rotation(tilt) @ (model.exit_point(tilt) - exit0)
-        step = model.step(volume, tilt, REPLAY_DT_S, exit_world, pour_dir, centre, receiver.opening.radius)
+        step = model.step(volume, tilt, REPLAY_DT_S, exit_world, pour_dir, centre, radius)
         volume -= step.out_ml
         left += step.out_ml
         received += step.received_ml
@@ -179,8 +181,74 @@ def scene_of(pool: Pool, pour: PoolPour) -> tuple[float, float]:
     return simulated_rim_drop_m(pour.container, pour.receiver, pour.particle_radius_m, max_angle, offset), offset
 
 
-def _replay_chunk(jobs: list[tuple[PoolPour, PourParameters, float, float]]) -> list[tuple[float, float]]:
-    return [(r.left_ml, r.received_ml) for r in (replay(*job) for job in jobs)]
+def replay_together(pours: list[PoolPour], params: PourParameters, scenes: list[tuple[float, float]]) -> np.ndarray:
+    """(n, 2) array of [left, received] mL: the pool pours of one container (``scenes``: each one's rim drop and
+    landing offset), replayed as ``replay`` does, all of them stepped together (numpy over the pours that flow
+    at each step; one pour's Python loop costs the same per step as several hundred of them here)."""
+    if not pours:
+        return np.empty((0, 2))
+    (container,) = {p.container for p in pours}
+    model = PourModel(container, params)
+    tilt0 = model.container.pour_start_tilt_rad
+    exit0 = model.exit_point(tilt0)
+    profiles = [PourProfile.from_degrees(p.angular_speed_deg_s, p.stop_angle_deg, p.hold_s) for p in pours]
+    steps = np.array([int(math.ceil((pr.duration_s + REPLAY_AFTER_S) / REPLAY_DT_S)) for pr in profiles])
+    # Longest pours first: those still stepping at step k are the first ``live[k]``.
+    order = np.argsort(-steps, kind="stable")
+    steps = steps[order]
+    live = np.searchsorted(-steps, -np.arange(int(steps[0])), side="right")
+    tilts = np.full((int(steps[0]), len(pours)), tilt0)
+    for j, i in enumerate(order):
+        tilts[: steps[j], j] += profiles[i].angle((np.arange(steps[j]) + 0.5) * REPLAY_DT_S)
+    # the receivers' opening centres (x, y, z rows) and radii, pouring towards +x
+    centre = np.array([[scenes[i][1], 0.0, -scenes[i][0]] for i in order]).T
+    radius = np.array([get_container(pours[i].receiver).opening.radius for i in order])
+    pour_dir = np.array([1.0, 0.0, 0.0])
+    volume = np.array([pours[i].start_volume_ml for i in order])
+    left, received = np.zeros(len(pours)), np.zeros(len(pours))
+    h0 = model.params.onset_head_m
+    for block in range(0, int(steps[0]), REPLAY_BLOCK_STEPS):
+        # What depends on the tilt alone, for a block of steps at once: the retained volume and the exit point,
+        # rotated with the container about the start exit point (world origin).
+        tilt_block = tilts[block : block + REPLAY_BLOCK_STEPS]
+        retained_block = model.retained_many(tilt_block)
+        lip = model.exits[np.minimum(np.rint(np.abs(tilt_block) / TILT_STEP).astype(np.int64), len(model.exits) - 1)] - exit0
+        cos, sin = np.cos(tilt_block), np.sin(tilt_block)
+        exit_block = np.stack([cos * lip[..., 0] + sin * lip[..., 2], lip[..., 1], cos * lip[..., 2] - sin * lip[..., 0]])
+        for b in range(len(tilt_block)):
+            m = int(live[block + b])
+            excess = volume[:m] - retained_block[b, :m]
+            flowing = np.flatnonzero(excess > 0.0)
+            if not len(flowing):
+                continue
+            excess = excess[flowing]
+            head = model.head_many(excess, tilt_block[b, flowing]) - h0
+            above = head > 0.0
+            if not above.all():
+                flowing, excess, head = flowing[above], excess[above], head[above]
+                if not len(flowing):
+                    continue
+            out = model.outflow_ml(np, volume[flowing], excess, head, REPLAY_DT_S)
+            landed = model.received_ml(
+                np, out, head, REPLAY_DT_S, exit_block[:, b, flowing], pour_dir, centre[:, flowing], radius[flowing]
+            )
+            volume[flowing] -= out
+            left[flowing] += out
+            received[flowing] += landed
+    result = np.empty((len(pours), 2))
+    result[order] = np.column_stack([left, received])
+    return result
+
+
+def _replay_chunk(jobs: list[tuple[PoolPour, PourParameters, float, float]]) -> np.ndarray:
+    """The jobs' [left, received] mL, each container's pours replayed together."""
+    out = np.empty((len(jobs), 2))
+    for container in {job[0].container for job in jobs}:
+        mine = [i for i, job in enumerate(jobs) if job[0].container == container]
+        for params in {jobs[i][1] for i in mine}:
+            same = [i for i in mine if jobs[i][1] == params]
+            out[same] = replay_together([jobs[i][0] for i in same], params, [(jobs[i][2], jobs[i][3]) for i in same])
+    return out
 
 
 def replay_all(pool: Pool, pours: list[PoolPour], params: PourParameters, executor: Executor | None = None) -> np.ndarray:
@@ -188,7 +256,7 @@ def replay_all(pool: Pool, pours: list[PoolPour], params: PourParameters, execut
     (each pour is independent; a fit replays the rows a hundred times)."""
     jobs = [(p, params, *scene_of(pool, p)) for p in pours]
     if executor is None or len(jobs) < 2:
-        return np.array(_replay_chunk(jobs), dtype=np.float64).reshape(-1, 2)
+        return _replay_chunk(jobs)
     n = min(REPLAY_CHUNKS, len(jobs))
     out = np.empty((len(jobs), 2))
     for i, part in enumerate(executor.map(_replay_chunk, [jobs[i::n] for i in range(n)])):

@@ -140,6 +140,7 @@ class PourModel:
         self.container = get_container(container)
         self.params = params
         self.retained, self.excess_at_head, self.exits = container_tables(container)
+        self.excess_table = np.array(self.excess_at_head)
         self.lip_width_m = 2 * self.container.opening.radius * params.lip_width_factor
         self.capacity_ml = float(self.container.capacity_ml)
 
@@ -171,6 +172,28 @@ class PourModel:
         index = min(int(round(abs(tilt) / TILT_STEP)), len(TILT_GRID) - 1)
         return np.asarray(self.exits[index])
 
+    def retained_many(self, tilt: np.ndarray) -> np.ndarray:
+        """``retained_ml`` of many tilts at once (the same interpolation, as arrays)."""
+        x = np.abs(tilt) / TILT_STEP
+        i = np.minimum(x.astype(np.int64), len(self.retained) - 1)
+        f = x - i
+        upper = self.retained[np.minimum(i + 1, len(self.retained) - 1)]
+        return np.asarray(np.where(i >= len(self.retained) - 1, self.retained[-1], self.retained[i] * (1.0 - f) + upper * f))
+
+    def head_many(self, excess_ml: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """``head_m`` of many (excess, tilt) pairs at once (the same table and interpolation, as arrays)."""
+        table = self.excess_table[np.minimum(np.rint(np.abs(tilt) / TILT_STEP).astype(np.int64), len(self.excess_table) - 1)]
+        k = np.count_nonzero(table <= excess_ml[:, None], axis=1)  # bisect_right in each row
+        inside = np.minimum(k, len(HEAD_GRID) - 1)
+        rows = np.arange(len(excess_ml))
+        low, high = table[rows, inside - 1], table[rows, inside]
+        span = high - low
+        f = np.divide(excess_ml - low, span, out=np.zeros_like(span), where=span > 0.0)
+        head = HEAD_GRID[inside - 1] + f * (HEAD_GRID[inside] - HEAD_GRID[inside - 1])
+        area = (table[:, -1] - table[:, -2]) / (HEAD_GRID[-1] - HEAD_GRID[-2])
+        above = HEAD_GRID[-1] + (excess_ml - table[:, -1]) / np.maximum(area, 1e-3)
+        return np.asarray(np.where(k >= len(HEAD_GRID), above, head))
+
     def step(
         self,
         volume_ml: float,
@@ -187,32 +210,61 @@ class PourModel:
         head = self.head_m(excess, tilt) - self.params.onset_head_m
         if head <= 0.0:
             return PourStep(0.0, 0.0, 0.0)
-        q = self.params.discharge_coefficient * (2.0 / 3.0) * math.sqrt(2 * G) * self.lip_width_m * head**1.5
-        if self.params.fill_flow_exponent:
-            q *= (max(volume_ml, 0.0) / self.capacity_ml) ** self.params.fill_flow_exponent
-        out = min(q * 1e6 * dt, excess)
-        flow_ml_s = out / dt
-        # Low flow clings to the lip and runs down the outside of the source: some of it stays on the
-        # wall and is lost, the rest drips straight down from the lip.
-        dribble = out * math.exp(-flow_ml_s / self.params.dribble_flow_ml_s)
-        lost = dribble * self.params.dribble_spill_fraction
-        drip = dribble - lost
-        stream = out - dribble
+        out = self.outflow_ml(_ONE_POUR, volume_ml, excess, head, dt)
         if receiver_centre is None:
             return PourStep(out, 0.0, out)
-        drop = max(float(exit_world[2] - receiver_centre[2]), 0.0)
+        received = self.received_ml(_ONE_POUR, out, head, dt, exit_world, pour_dir, receiver_centre, receiver_radius)
+        return PourStep(out, received, out - received)
+
+    # The pour law, written once for one pour's floats (``xp`` = ``_ONE_POUR``: the twin's 500 Hz step) and for
+    # arrays of many pours that all flow (``xp`` = numpy: the calibration's replay of the pool).
+
+    def outflow_ml(self, xp: Any, volume_ml: Any, excess_ml: Any, head_m: Any, dt: float) -> Any:
+        """Volume leaving over the lip in ``dt``: the weir on the head above the onset head, scaled by the fill."""
+        q = self.params.discharge_coefficient * (2.0 / 3.0) * math.sqrt(2 * G) * self.lip_width_m * head_m**1.5
+        if self.params.fill_flow_exponent:
+            q = q * (xp.maximum(volume_ml, 0.0) / self.capacity_ml) ** self.params.fill_flow_exponent
+        return xp.minimum(q * 1e6 * dt, excess_ml)
+
+    def received_ml(
+        self, xp: Any, out_ml: Any, head_m: Any, dt: float, exit_world: Any, pour_dir: Any, centre: Any, radius: Any
+    ) -> Any:
+        """Share of ``out_ml`` landing in the receiver's opening (``exit_world``, ``centre``: x, y, z first)."""
+        # Low flow clings to the lip and runs down the outside of the source: some of it stays on the
+        # wall and is lost, the rest drips straight down from the lip.
+        dribble = out_ml * xp.exp(-(out_ml / dt) / self.params.dribble_flow_ml_s)
+        lost = dribble * self.params.dribble_spill_fraction
+        drip = dribble - lost
+        stream = out_ml - dribble
+        drop = xp.maximum(exit_world[2] - centre[2], 0.0)
         # The stream leaves the crest horizontally at a share of the head's free-fall speed √(2 g h).
-        speed = self.params.throw_speed_factor * math.sqrt(2 * G * head)
-        throw = speed * math.sqrt(2 * drop / G)
+        speed = self.params.throw_speed_factor * xp.sqrt(2 * G * head_m)
+        throw = speed * xp.sqrt(2 * drop / G)
         sigma = self.params.stream_spread_m
 
-        def inside(offset: float) -> float:
+        def inside(offset: Any) -> Any:
             """Share landing within the opening's radius (a linear ramp over ±σ around the landing point)."""
-            miss = math.hypot(
-                exit_world[0] + pour_dir[0] * offset - receiver_centre[0],
-                exit_world[1] + pour_dir[1] * offset - receiver_centre[1],
+            miss = xp.hypot(
+                exit_world[0] + pour_dir[0] * offset - centre[0],
+                exit_world[1] + pour_dir[1] * offset - centre[1],
             )
-            return min(max((receiver_radius - miss) / (2 * sigma) + 0.5, 0.0), 1.0)
+            return xp.clip((radius - miss) / (2 * sigma) + 0.5, 0.0, 1.0)
 
-        received = stream * inside(throw) + drip * inside(0.0)
-        return PourStep(out, received, out - received)
+        return stream * inside(throw) + drip * inside(0.0)
+
+
+class _OnePour:
+    """math's functions under numpy's names, for the pour law on one pour's floats (numpy's cost more per call)."""
+
+    exp = staticmethod(math.exp)
+    sqrt = staticmethod(math.sqrt)
+    hypot = staticmethod(math.hypot)
+    minimum = staticmethod(min)
+    maximum = staticmethod(max)
+
+    @staticmethod
+    def clip(value: float, low: float, high: float) -> float:
+        return min(max(value, low), high)
+
+
+_ONE_POUR = _OnePour()
