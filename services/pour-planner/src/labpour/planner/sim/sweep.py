@@ -365,10 +365,12 @@ class Sweep:
         todo = interleave([[s for s in specs if s.key() not in done] for specs in design_lists(self.config)])
         return (todo if limit is None else todo[:limit]), len(done)
 
-    def _store(self, rec: dict[str, Any]) -> None:
+    def _store(self, *recs: dict[str, Any]) -> None:
+        """Append finished pours to the results file (flushed to disk) and update the manifest, once for them all
+        (the manifest reads the whole results file)."""
         with self.lock:
             with self.results.open("a", encoding="utf-8") as fh:
-                fh.write(json.dumps(rec) + "\n")
+                fh.write("".join(json.dumps(rec) + "\n" for rec in recs))
                 fh.flush()
                 os.fsync(fh.fileno())
             self.write_manifest()
@@ -402,7 +404,7 @@ class Sweep:
         so a sweep continues the shipped pool on a machine that never ran the sweep. Returns how many were added."""
         pool = Pool.load(pool_dir)
         done = {record_key(r) for r in read_records(self.results)}
-        added = 0
+        added: list[dict[str, Any]] = []
         for i, row in enumerate(pool.rows):
             rec: dict[str, Any] = {k: (int(v) if k in ("particles", "threads") else v) for k, v in row.items()}
             if record_key(rec) in done:
@@ -411,11 +413,12 @@ class Sweep:
             rec["curve_t_s"] = curve[0].tolist() if curve else []
             rec["curve_received_ml"] = curve[1].tolist() if curve else []
             rec["continued_from"] = pool_dir.as_posix()
-            self._store(rec)
+            added.append(rec)
             done.add(record_key(rec))
-            added += 1
-        self.log(f"sweep: {added} pours taken over from {pool_dir.as_posix()} ({len(pool.rows)} rows there)")
-        return added
+        if added:
+            self._store(*added)
+        self.log(f"sweep: {len(added)} pours taken over from {pool_dir.as_posix()} ({len(pool.rows)} rows there)")
+        return len(added)
 
     def run(self, limit: int | None = None) -> int:
         todo, already = self.pending(limit)
