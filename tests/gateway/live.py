@@ -129,6 +129,7 @@ def ur_backend_settings(controller: LiveGateway, state_dir: Path, **overrides: A
         "log_level": "WARNING",
         "ur_program_start_s": 15.0,
         "ur_rtde_stale_s": 5.0,
+        "ur_secondary_stale_s": 5.0,
     }
     values.update(overrides)
     return GatewaySettings(**values)

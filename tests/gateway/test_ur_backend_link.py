@@ -1,8 +1,10 @@
-"""The UR backend when its RTDE link to the controller fails: no old reading is reported as the arm's state, a
-job running then fails and says why, and the backend reconnects by itself once the controller answers again.
+"""The UR backend when its RTDE or secondary-interface link to the controller fails: no old reading is reported
+as the arm's state, a job running then fails and says why, and the backend reconnects by itself once the
+controller answers again.
 
-The controller is a twin process (its own UR sockets); the backend's RTDE connection goes through a relay the
-tests hold back (a silent link: connections stay open, nothing arrives) or kill and bring back on the same port.
+The controller is a twin process (its own UR sockets); the backend's RTDE and secondary connections each go
+through a relay the tests hold back (a silent link: connections stay open, nothing arrives) or kill and bring
+back on the same port.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ STALE_S = 1.0
 class Link:
     controller: LiveGateway
     rtde: Relay
+    secondary: Relay
     gateway: TestClient
 
 
@@ -37,6 +40,7 @@ def link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Link]:
     with (
         live_gateway(tmp_path_factory.mktemp("link-controller"), "1") as controller,
         Relay(controller.ur_host, (controller.ur_host, controller.ports["rtde"])) as rtde,
+        Relay(controller.ur_host, (controller.ur_host, controller.ports["secondary"])) as secondary,
     ):
         settings = ur_backend_settings(
             controller,
@@ -44,18 +48,22 @@ def link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Link]:
             ur_rtde_port=rtde.port,
             ur_rtde_stale_s=STALE_S,
             ur_rtde_reconnect_max_s=0.5,
+            ur_secondary_port=secondary.port,
+            ur_secondary_stale_s=STALE_S,
+            ur_secondary_reconnect_max_s=0.5,
         )
         with TestClient(create_app(settings)) as gateway:
-            yield Link(controller, rtde, gateway)
+            yield Link(controller, rtde, secondary, gateway)
 
 
 @pytest.fixture
 def healthy(link: Link) -> Iterator[Link]:
     """The link as each test finds it: up, the arm read."""
     yield link
-    link.rtde.release()
-    if not link.rtde.listening:
-        link.rtde.start()
+    for relay in (link.rtde, link.secondary):
+        relay.release()
+        if not relay.listening:
+            relay.start()
     reachable(link)
 
 
@@ -134,3 +142,37 @@ def test_a_job_running_when_the_link_goes_fails_and_says_why(healthy: Link) -> N
     assert healthy.gateway.post("/stop").status_code == 200
     assert healthy.gateway.post("/unlock").status_code == 200
     eventually(lambda: program_running(healthy) is False, 30, what="the program stopped on the arm")
+
+
+def test_a_secondary_link_that_goes_silent_or_away_reads_unreachable_and_programs_run_once_it_is_back(
+    healthy: Link,
+) -> None:
+    """Programs go out and their key messages come back on the secondary interface: while it is down the
+    gateway is not ready and takes no job, and the backend makes the connection again by itself."""
+    healthy.secondary.hold()
+    problem = unreachable(healthy)
+    assert problem["errors"][0]["field"] == "backend"
+    assert "secondary-interface" in problem["detail"] and f"port {healthy.secondary.port}" in problem["detail"]
+    assert healthy.gateway.get("/ready").status_code == 503
+    healthy.secondary.release()
+    reachable(healthy)
+    healthy.secondary.kill()
+    assert "secondary-interface" in unreachable(healthy)["detail"]
+    assert healthy.gateway.get("/ready").status_code == 503
+    refused = submit(healthy, {"kind": "urscript", "script": "set_digital_out(3, True)\n"})
+    assert refused.status_code == 503 and refused.json()["errors"][0]["field"] == "backend"
+    healthy.secondary.start()
+    reachable(healthy)
+    eventually(lambda: healthy.gateway.get("/ready").status_code == 200, 15, what="ready again")
+    # the new connection carries a program out and its key messages back
+    response = submit(healthy, {"kind": "urscript", "script": "set_digital_out(3, True)\n"})
+    assert response.status_code == 202, response.text
+    execution_id = response.json()["id"]
+
+    def finished() -> dict[str, Any] | None:
+        ex: dict[str, Any] = healthy.gateway.get(f"/executions/{execution_id}").json()
+        return ex if ex["status"] in TERMINAL else None
+
+    ex = eventually(finished, 60, what="the program sent after the reconnection finished")
+    assert ex["status"] == "succeeded", ex["error"]
+    assert eventually(lambda: reachable(healthy)["robot"]["digital_out"][3], 15, what="digital out 3 set on the arm")

@@ -58,6 +58,21 @@ class GatewaySettings(ServiceSettings):
         description="Longest wait between two attempts to reconnect RTDE to the UR controller (backend 'ur'); "
         "the waits double up to it.",
     )
+    ur_secondary_stale_s: float = Field(
+        1.0,
+        gt=0,
+        le=30,
+        description="Longest silence of the UR controller's secondary interface taken as the link being up "
+        "(backend 'ur'; the controller sends its state there at 10 Hz); past it, /state and /ready answer 503, "
+        "a running job fails and the connection is made again.",
+    )
+    ur_secondary_reconnect_max_s: float = Field(
+        2.0,
+        gt=0,
+        le=60,
+        description="Longest wait between two attempts to reconnect the secondary interface to the UR controller "
+        "(backend 'ur'); the waits double up to it.",
+    )
     serve_ur_sockets: bool = Field(True, description="Serve the twin's UR sockets (backend 'twin').")
 
     def speed(self) -> float | None:

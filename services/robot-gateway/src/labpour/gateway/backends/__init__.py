@@ -21,6 +21,8 @@ def create_backend(settings: GatewaySettings) -> RobotBackend:
             program_start_s=settings.ur_program_start_s,
             rtde_stale_s=settings.ur_rtde_stale_s,
             rtde_reconnect_max_s=settings.ur_rtde_reconnect_max_s,
+            secondary_stale_s=settings.ur_secondary_stale_s,
+            secondary_reconnect_max_s=settings.ur_secondary_reconnect_max_s,
         )
     from labpour.gateway.backends.twin import TwinBackend
 

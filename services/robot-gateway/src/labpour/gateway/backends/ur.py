@@ -16,7 +16,7 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, TypedDict
 
 import numpy as np
@@ -82,50 +82,51 @@ class RTDEState(TypedDict):
     digital_out_bits: int
 
 
-class RTDEReader:
-    """A minimal RTDE protocol-2 client: subscribes to the state the gateway reports, at 125 Hz, and keeps
-    the subscription.
+class ControllerStream:
+    """One of the controller's streams, kept open by a reader thread.
 
-    A connection that closes, or stays silent for ``stale_after_s``, is dropped and made again (protocol
-    version, output setup, start) after a wait that doubles from ``RECONNECT_FIRST_WAIT_S`` up to
-    ``reconnect_max_s``. ``state()`` answers only a sample younger than ``stale_after_s``: the arm moves at up
-    to a metre a second, so an older one is not where it is, and ``state()`` raises ``RobotUnreachable``."""
+    A connection that closes, or stays silent for ``stale_after_s``, is dropped and made again after a wait
+    that doubles from ``RECONNECT_FIRST_WAIT_S`` up to ``reconnect_max_s``. The stream counts as up only while
+    its latest message is younger than ``stale_after_s``; ``unreachable_reason()`` says why it is not. A
+    subclass names its interface, makes a new connection ready (``_handshake``) and reads it (``_read``, which
+    calls ``_received`` per message and raises when the connection fails)."""
 
     RECONNECT_FIRST_WAIT_S = 0.05
+    interface = "controller"  # in the reasons given: "no <interface> data from port ..."
 
-    def __init__(
-        self, host: str, port: int, *, stale_after_s: float = 0.5, reconnect_max_s: float = 2.0, connect_timeout_s: float = 5.0
-    ) -> None:
+    def __init__(self, host: str, port: int, *, stale_after_s: float, reconnect_max_s: float, connect_timeout_s: float) -> None:
         self.address = (host, port)
         self.stale_after_s = stale_after_s
         self.reconnect_max_s = reconnect_max_s
         self.connect_timeout_s = connect_timeout_s
         self.lock = threading.Lock()
-        self.latest: RTDEState | None = None
-        self._received_at = 0.0  # time.monotonic() of the latest sample
-        self._problem = "no RTDE data yet"  # why the stream stopped, for the reason state() gives
+        self._received_at: float | None = None  # time.monotonic() of the latest message
+        self._problem = f"no {self.interface} data yet"  # why the stream stopped, for the reason given
         self._sock: socket.socket | None = None
         self._closed = threading.Event()
         self.updated = threading.Event()
-        # The first connection is made here: a gateway whose controller does not answer at start-up does not start.
+
+    def _start(self) -> None:
+        """The first connection, made by the caller: a gateway whose controller does not answer at start-up
+        does not start."""
         sock = self._connect()
-        self.thread = threading.Thread(target=self._loop, args=(sock,), daemon=True, name="ur-rtde-reader")
+        self.thread = threading.Thread(target=self._loop, args=(sock,), daemon=True, name=f"ur-{self.interface}-reader")
         self.thread.start()
-        if not self.updated.wait(connect_timeout_s):
+        if not self.updated.wait(self.connect_timeout_s):
             self.close()
-            raise URError("no RTDE data from the controller")
+            raise URError(f"no {self.interface} data from the controller")
+
+    def _handshake(self, sock: socket.socket) -> None:
+        """Make a new connection ready to read (raises when the controller refuses)."""
+
+    def _read(self, sock: socket.socket) -> None:
+        raise NotImplementedError
 
     def _connect(self) -> socket.socket:
-        """A new connection, subscribed and started; the read timeout is the staleness limit."""
+        """A new connection, ready; the read timeout is the staleness limit."""
         sock = socket.create_connection(self.address, timeout=self.connect_timeout_s)
         try:
-            if rtde.request(sock, RTDEMessage.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2))[0] != 1:
-                raise URError("controller refused RTDE protocol 2")
-            reply = rtde.request(sock, RTDEMessage.CONTROL_PACKAGE_SETUP_OUTPUTS, rtde.setup_outputs_payload(125.0, RTDE_OUTPUTS))
-            if b"NOT_FOUND" in reply:
-                raise URError(f"controller lacks RTDE outputs: {reply[1:].decode()}")
-            if rtde.request(sock, RTDEMessage.CONTROL_PACKAGE_START)[0] != 1:
-                raise URError("controller refused RTDE start")
+            self._handshake(sock)
         except BaseException:
             sock.close()
             raise
@@ -133,7 +134,7 @@ class RTDEReader:
         with self.lock:
             if self._closed.is_set():
                 sock.close()
-                raise ConnectionError("RTDE reader closed")
+                raise ConnectionError(f"{self.interface} reader closed")
             self._sock = sock
         return sock
 
@@ -149,19 +150,91 @@ class RTDEReader:
                 except (OSError, URError, struct.error, IndexError) as exc:
                     self._lost(f"reconnecting: {exc or type(exc).__name__}")
                     continue
-                log.info("RTDE stream from %s:%d resumed", *self.address)
+                log.info("%s stream from %s:%d resumed", self.interface, *self.address)
             try:
                 self._read(sock)
             except (OSError, struct.error) as exc:  # closed, reset, or silent past the staleness limit
                 if not self._closed.is_set():
-                    log.warning("RTDE stream from %s:%d lost (%s); reconnecting", *self.address, exc or type(exc).__name__)
-                    self._lost(f"connection lost: {exc or type(exc).__name__}")
+                    name = exc or type(exc).__name__
+                    log.warning("%s stream from %s:%d lost (%s); reconnecting", self.interface, *self.address, name)
+                    self._lost(f"connection lost: {name}")
+            with self.lock:
+                self._sock = None
             with contextlib.suppress(OSError):
                 sock.close()
             sock = None
             if self.updated.is_set():  # that connection delivered: the next attempts start from the first wait
                 wait_s = self.RECONNECT_FIRST_WAIT_S
             self.updated.clear()
+
+    def _received(self) -> None:
+        """A message arrived (called by ``_read`` after it has stored what the message says)."""
+        with self.lock:
+            self._received_at = time.monotonic()
+        self.updated.set()
+
+    def _lost(self, problem: str) -> None:
+        with self.lock:
+            self._problem = problem
+
+    def _reason_locked(self) -> str | None:
+        """Why the stream is not up (None while it is); ``self.lock`` held."""
+        age = None if self._received_at is None else time.monotonic() - self._received_at
+        if age is not None and age <= self.stale_after_s:
+            return None
+        host, port = self.address
+        since = f"for {age:.1f} s" if age is not None else "yet"
+        return f"the UR controller at {host} is unreachable: no {self.interface} data from port {port} {since} ({self._problem})"
+
+    def unreachable_reason(self) -> str | None:
+        """Why the stream is not up (None while it is)."""
+        with self.lock:
+            return self._reason_locked()
+
+    def send(self, data: bytes) -> None:
+        """``data`` to the controller over the present connection; ``RobotUnreachable`` while the stream is down."""
+        with self.lock:
+            reason, sock = self._reason_locked(), self._sock
+        if reason is not None or sock is None:
+            raise RobotUnreachable(reason or f"no {self.interface} connection to the UR controller")
+        sock.sendall(data)
+
+    def close(self) -> None:
+        with self.lock:
+            self._closed.set()
+            sock = self._sock
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            with contextlib.suppress(OSError):
+                sock.close()
+
+
+class RTDEReader(ControllerStream):
+    """A minimal RTDE protocol-2 client: subscribes to the state the gateway reports, at 125 Hz, and keeps the
+    subscription (a new connection: protocol version, output setup, start). ``state()`` answers only a sample
+    younger than ``stale_after_s``: the arm moves at up to a metre a second, so an older one is not where it is,
+    and ``state()`` raises ``RobotUnreachable``."""
+
+    interface = "RTDE"
+
+    def __init__(
+        self, host: str, port: int, *, stale_after_s: float = 0.5, reconnect_max_s: float = 2.0, connect_timeout_s: float = 5.0
+    ) -> None:
+        super().__init__(
+            host, port, stale_after_s=stale_after_s, reconnect_max_s=reconnect_max_s, connect_timeout_s=connect_timeout_s
+        )
+        self.latest: RTDEState | None = None
+        self._start()
+
+    def _handshake(self, sock: socket.socket) -> None:
+        if rtde.request(sock, RTDEMessage.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2))[0] != 1:
+            raise URError("controller refused RTDE protocol 2")
+        reply = rtde.request(sock, RTDEMessage.CONTROL_PACKAGE_SETUP_OUTPUTS, rtde.setup_outputs_payload(125.0, RTDE_OUTPUTS))
+        if b"NOT_FOUND" in reply:
+            raise URError(f"controller lacks RTDE outputs: {reply[1:].decode()}")
+        if rtde.request(sock, RTDEMessage.CONTROL_PACKAGE_START)[0] != 1:
+            raise URError("controller refused RTDE start")
 
     def _read(self, sock: socket.socket) -> None:
         """Data packages into ``latest`` until the connection fails (raises)."""
@@ -182,45 +255,54 @@ class RTDEReader:
             )
             with self.lock:
                 self.latest = state
-                self._received_at = time.monotonic()
-            self.updated.set()
-
-    def _lost(self, problem: str) -> None:
-        with self.lock:
-            self._problem = problem
-
-    def _fresh(self) -> tuple[RTDEState | None, str]:
-        """The latest sample if it is fresh, else None and why not."""
-        with self.lock:
-            age = time.monotonic() - self._received_at
-            if self.latest is not None and age <= self.stale_after_s:
-                return self.latest.copy(), ""
-            since = f"for {age:.1f} s" if self.latest is not None else "yet"
-            problem = self._problem
-        host, port = self.address
-        return None, f"the UR controller at {host} is unreachable: no RTDE data from port {port} {since} ({problem})"
-
-    def unreachable_reason(self) -> str | None:
-        """Why there is no fresh sample (None while there is one)."""
-        sample, reason = self._fresh()
-        return None if sample is not None else reason
+            self._received()
 
     def state(self) -> RTDEState:
         """The latest sample; ``RobotUnreachable`` when it is older than the staleness limit."""
-        sample, reason = self._fresh()
-        if sample is None:
-            raise RobotUnreachable(reason)
-        return sample
-
-    def close(self) -> None:
         with self.lock:
-            self._closed.set()
-            sock = self._sock
-        if sock is not None:
-            with contextlib.suppress(OSError):
-                sock.shutdown(socket.SHUT_RDWR)
-            with contextlib.suppress(OSError):
-                sock.close()
+            reason, sample = self._reason_locked(), self.latest
+        if reason is not None or sample is None:
+            raise RobotUnreachable(reason or "no RTDE data yet")
+        return sample.copy()
+
+
+class SecondaryReader(ControllerStream):
+    """The secondary interface (30002): programs go to the controller over it, and its messages come back on it
+    (robot state at 10 Hz, a runtime exception, a program's key messages), each handed to ``on_message``."""
+
+    interface = "secondary-interface"
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        on_message: Callable[[int, bytes], None],
+        *,
+        stale_after_s: float = 1.0,
+        reconnect_max_s: float = 2.0,
+        connect_timeout_s: float = 5.0,
+    ) -> None:
+        super().__init__(
+            host, port, stale_after_s=stale_after_s, reconnect_max_s=reconnect_max_s, connect_timeout_s=connect_timeout_s
+        )
+        self.on_message = on_message
+        self._start()
+
+    def _read(self, sock: socket.socket) -> None:
+        buffer = b""
+        while not self._closed.is_set():
+            chunk = sock.recv(65536)
+            if not chunk:
+                raise ConnectionError("connection closed by the controller")
+            buffer += chunk
+            try:
+                messages, buffer = primary.split_messages(buffer)
+            except ValueError as exc:  # out of step with the framing: only a new connection recovers
+                raise ConnectionError(f"unreadable message: {exc}") from None
+            for kind, payload in messages:
+                self.on_message(kind, payload)
+            if messages:
+                self._received()
 
 
 class Dashboard:
@@ -254,11 +336,12 @@ class URBackend:
         program_start_s: float = 2.0,
         rtde_stale_s: float = 0.5,
         rtde_reconnect_max_s: float = 2.0,
+        secondary_stale_s: float = 1.0,
+        secondary_reconnect_max_s: float = 2.0,
     ) -> None:
         self.host = host
         self.program_start_s = program_start_s
         self.description = f"a real UR ({host})"
-        self.secondary_port = secondary_port
         self.dashboard = Dashboard(host, dashboard_port)
         self.rtde = RTDEReader(host, rtde_port, stale_after_s=rtde_stale_s, reconnect_max_s=rtde_reconnect_max_s)
         self._model_robot = Robot(speed_factor=None)  # the cell model's arm: grasps are planned with its geometry
@@ -266,45 +349,41 @@ class URBackend:
         self._model_robot.set_tcp(self.cell.data["robot"]["tcp_offset"])
         self.errors: list[tuple[str, int, int]] = []
         self.program_keys: list[tuple[str, str]] = []  # (title, program name) of the key messages, in order
-        self._secondary = socket.create_connection((host, secondary_port), timeout=5)
         self._messages_lock = threading.Lock()
-        self._reader = threading.Thread(target=self._read_secondary, daemon=True, name="ur-secondary-reader")
-        self._reader.start()
+        try:
+            self.secondary = SecondaryReader(
+                host,
+                secondary_port,
+                self._on_secondary_message,
+                stale_after_s=secondary_stale_s,
+                reconnect_max_s=secondary_reconnect_max_s,
+            )
+        except BaseException:
+            self.rtde.close()
+            raise
 
-    def _read_secondary(self) -> None:
-        sock = self._secondary
-        sock.settimeout(None)
-        buffer = b""
-        while True:
-            try:
-                chunk = sock.recv(65536)
-            except OSError:
-                return
-            if not chunk:
-                return
-            buffer += chunk
-            try:
-                messages, buffer = primary.split_messages(buffer)
-            except ValueError:
-                return
-            for kind, payload in messages:
-                error = primary.read_runtime_exception(kind, payload)
-                key = primary.read_key_message(kind, payload)
-                with self._messages_lock:
-                    if error is not None:
-                        self.errors.append(error)
-                    if key is not None and key[0] in ProgramKey._value2member_map_:
-                        self.program_keys.append(key)
+    def _on_secondary_message(self, kind: int, payload: bytes) -> None:
+        error = primary.read_runtime_exception(kind, payload)
+        key = primary.read_key_message(kind, payload)
+        with self._messages_lock:
+            if error is not None:
+                self.errors.append(error)
+            if key is not None and key[0] in ProgramKey._value2member_map_:
+                self.program_keys.append(key)
 
     def close(self) -> None:
         self.rtde.close()
-        with contextlib.suppress(OSError):
-            self._secondary.close()
+        self.secondary.close()
         self.cell.close()
 
     # ---- state ------------------------------------------------------------------------------------
     def state(self) -> CellState:
+        """The arm as RTDE reads it; ``RobotUnreachable`` while either stream is down (without the secondary
+        interface no program can be sent nor followed)."""
         s = self.rtde.state()
+        reason = self.secondary.unreachable_reason()
+        if reason is not None:
+            raise RobotUnreachable(reason)
         robot = RobotState(
             joints=s["q"],
             tcp_pose=s["tcp_pose"],
@@ -320,7 +399,7 @@ class URBackend:
         return CellState(robot=robot, objects={}, devices={}, simulated_s=s["timestamp"], backend=f"ur@{self.host}")
 
     def unreachable_reason(self) -> str | None:
-        return self.rtde.unreachable_reason()
+        return self.rtde.unreachable_reason() or self.secondary.unreachable_reason()
 
     def _state_if_reachable(self) -> CellState | None:
         """The state for a failed job's record: none while the controller is unreachable."""
@@ -388,9 +467,9 @@ class URBackend:
             raise _Stopped("stopped by POST /stop before the program was sent")
         try:
             t_start = self.rtde.state()["timestamp"]
+            self.secondary.send(script.encode())
         except RobotUnreachable as exc:
             raise RobotUnreachable(f"{exc}; the program was not sent") from None
-        self._secondary.sendall(script.encode())
         log_event("program sent", bytes=len(script))
         sent_at = time.monotonic()
         deadline = sent_at + timeout_s
@@ -398,6 +477,9 @@ class URBackend:
         while time.monotonic() < deadline:
             try:
                 s = self.rtde.state()
+                reason = self.secondary.unreachable_reason()
+                if reason is not None:  # the program's key messages and errors would be missed
+                    raise RobotUnreachable(reason)
             except RobotUnreachable as exc:
                 log_event("controller unreachable", reason=str(exc))
                 message = f"lost the controller while its program ran ({exc}); it may still be running there"
