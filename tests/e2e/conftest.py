@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Iterator
 from typing import Any
 
@@ -110,12 +111,40 @@ def start_stopped(stack: Stack) -> None:
     stack.up()
 
 
-# Short timeouts and backoffs so that a dependency that is down or hangs reaches the operator in seconds.
+def kill(cell: Cell, service: str) -> None:
+    """The service's process group killed (SIGKILL), and gone."""
+    pid = cell.stack.running_pid(service)
+    assert pid is not None
+    os.killpg(pid, signal.SIGKILL)
+    eventually(lambda: cell.stack.running_pid(service) is None, 10, what=f"{service} gone")
+
+
+SERVICE_TIMEOUT_SETTING = "LABPOUR_ORCHESTRATOR_SERVICE_TIMEOUT_S"
+# The orchestrator's timeout of one call to another service. The workflow tests run with a generous one: on a
+# busy machine a camera call or a plan can take seconds, and a timeout would stop a run that should succeed. The
+# failure tests (those using ``failure_timeouts``) run with a short one, so that a dependency that hangs reaches
+# the operator in seconds.
+WORKFLOW_SERVICE_TIMEOUT_S = 30.0
+FAILURE_SERVICE_TIMEOUT_S = 3.0
+# Short backoffs and few retries: a dependency that is down reaches the operator in seconds.
 ORCHESTRATOR_ENV = {
-    "LABPOUR_ORCHESTRATOR_SERVICE_TIMEOUT_S": "3",
+    SERVICE_TIMEOUT_SETTING: str(WORKFLOW_SERVICE_TIMEOUT_S),
     "LABPOUR_ORCHESTRATOR_STEP_BACKOFF_S": "0.2",
     "LABPOUR_ORCHESTRATOR_SERVICE_RETRIES": "2",
 }
+
+
+def orchestrator_restarted_with(stack: Stack, setting: str, value: str) -> None:
+    """The live orchestrator restarted with ``setting`` at ``value`` (kept for later restarts)."""
+    env = stack.extra_env.setdefault("orchestrator", {})
+    if env.get(setting) == value:
+        return
+    env[setting] = value
+    pid = stack.running_pid("orchestrator")
+    if pid is not None:
+        os.killpg(pid, signal.SIGKILL)
+        eventually(lambda: stack.running_pid("orchestrator") is None, 10, what="orchestrator gone")
+    start_stopped(stack)
 
 
 @pytest.fixture(scope="session")
@@ -136,6 +165,15 @@ def orchestrated_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Sta
         yield stack
     finally:
         stack.down()
+
+
+@pytest.fixture(scope="module")
+def failure_timeouts(orchestrated_stack: Stack) -> Iterator[None]:
+    """The orchestrator with the failure tests' short service timeout for one module's tests, then the
+    workflow tests' generous one again."""
+    orchestrator_restarted_with(orchestrated_stack, SERVICE_TIMEOUT_SETTING, str(FAILURE_SERVICE_TIMEOUT_S))
+    yield
+    orchestrator_restarted_with(orchestrated_stack, SERVICE_TIMEOUT_SETTING, str(WORKFLOW_SERVICE_TIMEOUT_S))
 
 
 @pytest.fixture

@@ -17,15 +17,11 @@ from typing import Any
 import pytest
 
 from .browser import SCREENSHOTS, chromium_fixture, machine_note  # noqa: F401  (the fixture `chromium`)
-from .conftest import TERMINAL, Cell, start_stopped
-from .test_resilience import kill
+from .conftest import TERMINAL, Cell, kill, start_stopped
 from .test_workflows import assert_each_action_once
 
 TOKEN = "console-operator-token"
 AUTH_SETTING = "LABPOUR_ORCHESTRATOR_AUTH_TOKENS"
-# The orchestrator's default: the e2e stack's 3 s (for the failure tests) lets a camera call on a busy machine time
-# out, and the run then waits for that instead.
-TIMEOUT_SETTING = "LABPOUR_ORCHESTRATOR_SERVICE_TIMEOUT_S"
 PARAMETERS = {"wash_ml": 30.0, "media_ml": 30.0}
 DESKTOP = {"width": 1280, "height": 800}
 TABLET = {"width": 820, "height": 1180}
@@ -39,8 +35,6 @@ def guarded_cell(cell: Cell) -> Iterator[Cell]:
     env = cell.stack.extra_env.setdefault("orchestrator", {})
     kill(cell, "orchestrator")
     env[AUTH_SETTING] = TOKEN
-    shared_timeout = env.get(TIMEOUT_SETTING)
-    env[TIMEOUT_SETTING] = "30"
     start_stopped(cell.stack)
     cell.orchestrator.headers["Authorization"] = f"Bearer {TOKEN}"
     try:
@@ -49,10 +43,6 @@ def guarded_cell(cell: Cell) -> Iterator[Cell]:
         cell.reset()
         kill(cell, "orchestrator")
         env.pop(AUTH_SETTING)
-        if shared_timeout is None:
-            env.pop(TIMEOUT_SETTING)
-        else:
-            env[TIMEOUT_SETTING] = shared_timeout
         cell.orchestrator.headers.pop("Authorization")
         start_stopped(cell.stack)
 

@@ -7,18 +7,12 @@ import signal
 
 import pytest
 
-from labpour.core.testing import eventually
-
-from .conftest import TERMINAL, Cell, start_stopped
+from .conftest import TERMINAL, Cell, kill, start_stopped
 from .test_workflow_change_media import PARAMETERS as CHANGE_MEDIA_PARAMETERS
 from .test_workflows import assert_each_action_once, assert_pours_recorded, poured_from_bottles
 
-
-def kill(cell: Cell, service: str) -> None:
-    pid = cell.stack.running_pid(service)
-    assert pid is not None
-    os.killpg(pid, signal.SIGKILL)
-    eventually(lambda: cell.stack.running_pid(service) is None, 10, what=f"{service} gone")
+# The failure tests: the orchestrator's short service timeout (a hanging dependency reaches the operator in seconds).
+pytestmark = pytest.mark.usefixtures("failure_timeouts")
 
 
 def killed_and_restarted_mid(cell: Cell, workflow: str, predicate, **body) -> dict:
