@@ -175,12 +175,13 @@ def test_rows_replayed_in_processes_match_the_sequential_replay() -> None:
 @pytest.mark.parametrize("container", POURERS)
 def test_pours_replayed_together_match_each_pour_stepped_alone(container: str) -> None:
     """The pool is replayed all pours at once; each must come out as the twin's own step loop pours it alone:
-    the longest pour, the fullest and the emptiest start, with and without the calibration."""
+    the shortest pour and the fullest and the emptiest start (pours of different lengths, flowing hard and barely),
+    with and without the calibration."""
     pool = load_pool(POOL)
     rows = [p for p in pool.pours if p.container == container]
     by_length = sorted(rows, key=lambda p: 2 * p.stop_angle_deg / p.angular_speed_deg_s + p.hold_s)
     by_start = sorted(rows, key=lambda p: p.start_volume_ml)
-    picked = list({p.row: p for p in (by_length[-1], by_start[0], by_start[-1])}.values())
+    picked = list({p.row: p for p in (by_length[0], by_start[0], by_start[-1])}.values())
     for params in (PourParameters.nominal(container), PourParameters()):
         alone = np.array([[r.left_ml, r.received_ml] for r in (replay(p, params, *scene_of(pool, p)) for p in picked)])
         together = replay_all(pool, picked, params)
