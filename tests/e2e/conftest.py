@@ -14,6 +14,10 @@ from labpour.core.stack import Stack, StackError
 from labpour.core.testing import eventually
 
 TERMINAL = {"finishedSuccessfully", "finishedWithError", "cancelled"}
+# How often a test asks for a run it waits for. The statuses waited for last until someone acts, so a slow poll
+# loses nothing but its interval; each poll is a GET /runs/{id} the orchestrator answers with every step, and at
+# ten a second those took the cores the services under test needed.
+RUN_POLL_S = 0.5
 
 
 class Cell:
@@ -54,7 +58,7 @@ class Cell:
             return run if run["status"] in statuses else None
 
         return eventually(
-            reached, timeout_s, what=f"run {run_id} in {sorted(statuses)}", interval_s=0.1, ignoring=(httpx.HTTPError,)
+            reached, timeout_s, what=f"run {run_id} in {sorted(statuses)}", interval_s=RUN_POLL_S, ignoring=(httpx.HTTPError,)
         )
 
     def wait_step(self, run_id: str, predicate: Any, timeout_s: float = 600.0) -> dict[str, Any]:
