@@ -358,8 +358,9 @@ class URBackend:
                 stale_after_s=secondary_stale_s,
                 reconnect_max_s=secondary_reconnect_max_s,
             )
-        except BaseException:
+        except BaseException:  # no secondary interface: this backend does not start
             self.rtde.close()
+            self.cell.close()
             raise
 
     def _on_secondary_message(self, kind: int, payload: bytes) -> None:
