@@ -114,6 +114,18 @@ def summary(records: list[dict[str, Any]], method: str) -> dict[str, Any]:
     }
 
 
+FILL_BANDS = ((0.0, 0.15), (0.15, 0.5), (0.5, 1.01))  # of the vessel's capacity
+
+
+def by_fill(records: list[dict[str, Any]], method: str) -> dict[str, dict[str, Any]]:
+    """The method's summary per band of true fill (fraction of capacity)."""
+    bands = {}
+    for lo, hi in FILL_BANDS:
+        subset = [r for r in records if lo <= r["true_ml"] / get_container(r["vessel"]).capacity_ml < hi]
+        bands[f"{lo * 100:.0f}-{min(hi, 1.0) * 100:.0f} %"] = summary(subset, method) if subset else {"n": 0, "answered": 0}
+    return bands
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, action="append", help="level sample folder (repeatable)")
@@ -135,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         ious = np.array([r["iou"] for r in records])
         results["folders"][folder.name] = {
             "methods": {m: summary(records, m) for m in methods},
+            "geometry_by_fill": by_fill(records, "geometry"),
             "mask_iou": dict(zip(MASKS, ious.mean(axis=0).tolist(), strict=True)),
             "records": records,
         }
@@ -156,6 +169,20 @@ def main(argv: list[str] | None = None) -> int:
             log.print(
                 f"| {name} | {method} | {s['answered']}/{s['n']} | {s['mape_pct']:.1f} | {s['median_ape_pct']:.1f} | "
                 f"{s['worst_error_ml']:.1f} | {coverage} | {s['within_container_r']:.2f} | {s['flagged']} |"
+            )
+    log.print("")
+    log.print("The geometry method by true fill (fraction of the vessel's capacity):")
+    log.print("")
+    log.print("| folder | fill | answered | MAPE % | median APE % | worst error mL | 90 % coverage | flagged |")
+    log.print("|---|---|---|---|---|---|---|---|")
+    for name, folder_result in results["folders"].items():
+        for band, s in folder_result["geometry_by_fill"].items():
+            if not s["answered"]:
+                log.print(f"| {name} | {band} | 0/{s['n']} | | | | | |")
+                continue
+            log.print(
+                f"| {name} | {band} | {s['answered']}/{s['n']} | {s['mape_pct']:.1f} | {s['median_ape_pct']:.1f} | "
+                f"{s['worst_error_ml']:.1f} | {s['coverage_90']:.2f} | {s['flagged']} |"
             )
     log.print("")
     log.print("SDE masks against the ground truth (IoU in the SDE's view, mean over the held-out images):")

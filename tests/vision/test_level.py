@@ -112,6 +112,22 @@ def test_a_pose_reads_the_level_with_the_vessel_geometry(client, view):
     assert image["timings"]["level_ms"] > 0
 
 
+def test_a_reading_near_the_floor_is_flagged_and_its_interval_reaches_empty(client, view):
+    """Low fills are read too high on held-out renders, so a reading in the strip's bottom rows says so."""
+    rim = get_container(VESSEL).rim_height_m
+    low_fill = render_container_view(
+        VESSEL, 30.0, seed=11, distance_m=0.3, elevation_deg=45.0, width=320, height=240, spp=4, look_at=(0.0, 0.0, 0.5 * rim)
+    )
+    body = post(client, low_fill, low_fill.camera_pose.to_list()).json()
+    image = body["images"][0]
+    assert body["low_confidence"] and image["low_confidence"]
+    assert any("near the floor" in w for w in image["warnings"])
+    assert body["interval_low_ml"] == 0.0 <= body["volume_ml"] <= body["interval_high_ml"]
+    # The 400 mL view reads well above the floor: no such warning, an interval above empty.
+    mid = post(client, view, view.camera_pose.to_list()).json()
+    assert not any("near the floor" in w for w in mid["images"][0]["warnings"]) and mid["interval_low_ml"] > 0.0
+
+
 def test_the_pose_travels_as_a_multipart_field_too(client, view):
     reply = client.post(
         "/estimate-volume",

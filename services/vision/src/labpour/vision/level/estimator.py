@@ -31,6 +31,10 @@ from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_
 
 MAX_ELEVATION_DEG = 75.0
 TRAINED_ELEVATION_DEG = (30.0, 70.0)
+# A reading in the bottom rows of the strip (about the lowest sixth of the height): on held-out renders the reader
+# reads such low fills too high, often twice the volume, with a narrow interval (bench/results/vision_accuracy.md,
+# by fill). Such a reading is flagged and its interval reaches down to the empty vessel.
+NEAR_FLOOR_ROWS = 20
 MIN_SILHOUETTE_IOU = 0.5
 MIN_IN_VIEW_FRACTION = 0.97
 SILHOUETTE_RINGS = 24
@@ -189,6 +193,12 @@ class LevelEstimator:
             )
         if reading.ambiguous:
             warnings.append(f"the liquid line is ambiguous: its 90 % interval spans {low:.0f}–{high:.0f} mL")
+        if reading.row < NEAR_FLOOR_ROWS:
+            low = 0.0
+            warnings.append(
+                f"the liquid line is read near the floor ({volume:.0f} mL), where the level reader reads low fills too "
+                "high: the interval reaches down to the empty vessel"
+            )
         return LevelEstimate(
             volume_ml=volume,
             interval_ml=(low, high),
