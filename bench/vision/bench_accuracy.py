@@ -114,6 +114,27 @@ def summary(records: list[dict[str, Any]], method: str) -> dict[str, Any]:
     }
 
 
+def summary_cells(s: dict[str, Any], *, with_correlation: bool) -> list[str]:
+    """A :func:`summary` as table cells: answered, MAPE, median, worst, coverage, [within-container r,] flagged."""
+    if not s["answered"]:
+        return [f"0/{s['n']}"] + [""] * (6 if with_correlation else 5)
+    coverage = "none" if s["coverage_90"] is None else f"{s['coverage_90']:.2f}"
+    correlation = [f"{s['within_container_r']:.2f}"] if with_correlation else []
+    return [
+        f"{s['answered']}/{s['n']}",
+        f"{s['mape_pct']:.1f}",
+        f"{s['median_ape_pct']:.1f}",
+        f"{s['worst_error_ml']:.1f}",
+        coverage,
+        *correlation,
+        str(s["flagged"]),
+    ]
+
+
+def table_row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
 FILL_BANDS = ((0.0, 0.15), (0.15, 0.5), (0.5, 1.01))  # of the vessel's capacity
 
 
@@ -162,14 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     log.print("|---|---|---|---|---|---|---|---|---|")
     for name, folder_result in results["folders"].items():
         for method, s in folder_result["methods"].items():
-            if not s["answered"]:
-                log.print(f"| {name} | {method} | 0/{s['n']} | | | | | | |")
-                continue
-            coverage = "none" if s["coverage_90"] is None else f"{s['coverage_90']:.2f}"
-            log.print(
-                f"| {name} | {method} | {s['answered']}/{s['n']} | {s['mape_pct']:.1f} | {s['median_ape_pct']:.1f} | "
-                f"{s['worst_error_ml']:.1f} | {coverage} | {s['within_container_r']:.2f} | {s['flagged']} |"
-            )
+            log.print(table_row([name, method, *summary_cells(s, with_correlation=True)]))
     log.print("")
     log.print("The geometry method by true fill (fraction of the vessel's capacity):")
     log.print("")
@@ -177,13 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     log.print("|---|---|---|---|---|---|---|---|")
     for name, folder_result in results["folders"].items():
         for band, s in folder_result["geometry_by_fill"].items():
-            if not s["answered"]:
-                log.print(f"| {name} | {band} | 0/{s['n']} | | | | | |")
-                continue
-            log.print(
-                f"| {name} | {band} | {s['answered']}/{s['n']} | {s['mape_pct']:.1f} | {s['median_ape_pct']:.1f} | "
-                f"{s['worst_error_ml']:.1f} | {s['coverage_90']:.2f} | {s['flagged']} |"
-            )
+            log.print(table_row([name, band, *summary_cells(s, with_correlation=False)]))
     log.print("")
     log.print("SDE masks against the ground truth (IoU in the SDE's view, mean over the held-out images):")
     log.print("")

@@ -92,6 +92,15 @@ def program_running(link: Link) -> bool | None:
     return bool(response.json()["robot"]["program_running"]) if response.status_code == 200 else None
 
 
+def assert_down_naming(link: Link, words: str, port: int) -> None:
+    """The backend reads a held link as down: /state's problem names the backend field, ``words`` and the
+    link's port, and the gateway is not ready."""
+    problem = unreachable(link)
+    assert problem["errors"][0]["field"] == "backend"
+    assert words in problem["detail"] and f"port {port}" in problem["detail"]
+    assert link.gateway.get("/ready").status_code == 503
+
+
 def submit(link: Link, job: dict[str, Any]) -> Any:
     return link.gateway.post("/execute", json={"job": job}, headers={"Idempotency-Key": os.urandom(8).hex()})
 
@@ -99,10 +108,7 @@ def submit(link: Link, job: dict[str, Any]) -> Any:
 def test_a_silent_link_reads_unreachable_and_the_backend_reconnects_when_it_speaks_again(healthy: Link) -> None:
     before = reachable(healthy)["simulated_s"]
     healthy.rtde.hold()
-    problem = unreachable(healthy)
-    assert problem["errors"][0]["field"] == "backend"
-    assert "unreachable" in problem["detail"] and f"port {healthy.rtde.port}" in problem["detail"]
-    assert healthy.gateway.get("/ready").status_code == 503
+    assert_down_naming(healthy, "unreachable", healthy.rtde.port)
     healthy.rtde.release()
     after = reachable(healthy)
     assert after["simulated_s"] > before  # a fresh reading of the controller, not the one before the silence
@@ -150,10 +156,7 @@ def test_a_secondary_link_that_goes_silent_or_away_reads_unreachable_and_program
     """Programs go out and their key messages come back on the secondary interface: while it is down the
     gateway is not ready and takes no job, and the backend makes the connection again by itself."""
     healthy.secondary.hold()
-    problem = unreachable(healthy)
-    assert problem["errors"][0]["field"] == "backend"
-    assert "secondary-interface" in problem["detail"] and f"port {healthy.secondary.port}" in problem["detail"]
-    assert healthy.gateway.get("/ready").status_code == 503
+    assert_down_naming(healthy, "secondary-interface", healthy.secondary.port)
     healthy.secondary.release()
     reachable(healthy)
     healthy.secondary.kill()
