@@ -216,7 +216,6 @@ class VolumeEstimator:
         seg = self.segment(rgb, intrinsics)
         timings = seg.timings_ms
         masks = seg.masks
-        depths = np.exp(seg.log_depths).astype(np.float32)
         variant = "depth_volume" if vessel_volume_ml is not None and "depth_volume" in self.variants else "depth"
         t2 = time.perf_counter()
         volume = self.lve_volume(variant, self.lve_planes(seg), vessel_volume_ml)
@@ -230,7 +229,9 @@ class VolumeEstimator:
             vessel_confidence=seg.confidence,
             vessel_pixel_fraction=seg.fraction,
             masks=dict(zip(("vessel", "liquid", "opening"), masks, strict=True)) if keep_maps else {},
-            depths=dict(zip(("vessel", "liquid", "opening"), depths * masks, strict=True)) if keep_maps else {},
+            depths=dict(zip(("vessel", "liquid", "opening"), np.exp(seg.log_depths).astype(np.float32) * masks, strict=True))
+            if keep_maps
+            else {},
             log_depths=seg.log_depths if keep_maps else None,
             timings_ms=timings,
         )
