@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
-from labpour.core.containers import get_container, tilt_rotation
+from labpour.core.containers import get_container, tilt_rotate_about_y, tilt_rotation
 from labpour.core.containers.pour_scene import SIM_CLEARANCE_M, SIM_WALL_FACTOR, receiver_rim_drop_m
 from labpour.core.contracts.planner import PourProfile
-from labpour.gateway.pour import TILT_STEP, PourModel, PourParameters
+from labpour.gateway.pour import PourModel, PourParameters
 
 REPLAY_DT_S = 0.002  # the twin's controller step
 REPLAY_AFTER_S = 1.0  # simulated time after the rotation back ends (the liquid has receded from the lip)
@@ -212,9 +212,7 @@ def replay_together(pours: list[PoolPour], params: PourParameters, scenes: list[
         # rotated with the container about the start exit point (world origin).
         tilt_block = tilts[block : block + REPLAY_BLOCK_STEPS]
         retained_block = model.retained_many(tilt_block)
-        lip = model.exits[np.minimum(np.rint(np.abs(tilt_block) / TILT_STEP).astype(np.int64), len(model.exits) - 1)] - exit0
-        cos, sin = np.cos(tilt_block), np.sin(tilt_block)
-        exit_block = np.stack([cos * lip[..., 0] + sin * lip[..., 2], lip[..., 1], cos * lip[..., 2] - sin * lip[..., 0]])
+        exit_block = np.moveaxis(tilt_rotate_about_y(model.exit_points_many(tilt_block) - exit0, tilt_block), -1, 0)
         for b in range(len(tilt_block)):
             m = int(live[block + b])
             excess = volume[:m] - retained_block[b, :m]

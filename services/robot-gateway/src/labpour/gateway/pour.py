@@ -144,6 +144,17 @@ class PourModel:
         self.lip_width_m = 2 * self.container.opening.radius * params.lip_width_factor
         self.capacity_ml = float(self.container.capacity_ml)
 
+    @staticmethod
+    def _tilt_row(tilt: float) -> int:
+        """The row of the per-tilt tables (exit points, excess by head) nearest ``tilt``, the last beyond the grid."""
+        return min(int(round(abs(tilt) / TILT_STEP)), len(TILT_GRID) - 1)
+
+    @staticmethod
+    def _tilt_rows(tilt: np.ndarray) -> np.ndarray:
+        """``_tilt_row`` of many tilts (``np.rint`` rounds halves to even, as ``round`` does)."""
+        rows: np.ndarray = np.minimum(np.rint(np.abs(tilt) / TILT_STEP).astype(np.int64), len(TILT_GRID) - 1)
+        return rows
+
     def _lookup(self, table: np.ndarray, tilt: float) -> float:
         """Linear interpolation on the 0.5° grid (scalar; np.interp costs more per call at 500 Hz)."""
         x = abs(tilt) / TILT_STEP
@@ -158,7 +169,7 @@ class PourModel:
 
     def head_m(self, excess_ml: float, tilt: float) -> float:
         """Height of the free surface above the exit lip with ``excess_ml`` above the retained volume."""
-        row = self.excess_at_head[min(int(round(abs(tilt) / TILT_STEP)), len(self.excess_at_head) - 1)]
+        row = self.excess_at_head[self._tilt_row(tilt)]
         k = bisect.bisect_right(row, excess_ml)
         if k >= len(row):  # above the table: the last section's area carries on
             area = (row[-1] - row[-2]) / (_HEADS[-1] - _HEADS[-2])
@@ -169,8 +180,11 @@ class PourModel:
 
     def exit_point(self, tilt: float) -> np.ndarray:
         """The lip point liquid leaves over (container frame), from the catalogue at 0.5° steps."""
-        index = min(int(round(abs(tilt) / TILT_STEP)), len(TILT_GRID) - 1)
-        return np.asarray(self.exits[index])
+        return np.asarray(self.exits[self._tilt_row(tilt)])
+
+    def exit_points_many(self, tilt: np.ndarray) -> np.ndarray:
+        """``exit_point`` of many tilts at once: ``tilt.shape`` × 3."""
+        return np.asarray(self.exits[self._tilt_rows(tilt)])
 
     def retained_many(self, tilt: np.ndarray) -> np.ndarray:
         """``retained_ml`` of many tilts at once (the same interpolation, as arrays)."""
@@ -182,7 +196,7 @@ class PourModel:
 
     def head_many(self, excess_ml: np.ndarray, tilt: np.ndarray) -> np.ndarray:
         """``head_m`` of many (excess, tilt) pairs at once (the same table and interpolation, as arrays)."""
-        table = self.excess_table[np.minimum(np.rint(np.abs(tilt) / TILT_STEP).astype(np.int64), len(self.excess_table) - 1)]
+        table = self.excess_table[self._tilt_rows(tilt)]
         k = np.count_nonzero(table <= excess_ml[:, None], axis=1)  # bisect_right in each row
         inside = np.minimum(k, len(HEAD_GRID) - 1)
         rows = np.arange(len(excess_ml))

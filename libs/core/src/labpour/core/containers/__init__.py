@@ -69,6 +69,7 @@ __all__ = [
     "get_container",
     "is_watertight",
     "mesh_volume",
+    "tilt_rotate_about_y",
     "tilt_rotation",
     "world_up",
 ]
@@ -101,6 +102,14 @@ def tilt_rotation(tilt_rad: float, tilt_axis: TiltAxis = "y") -> FloatArray:
         return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
     _check_axis(tilt_axis)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def tilt_rotate_about_y(vectors: FloatArray, tilt_rad: FloatArray) -> FloatArray:
+    """``tilt_rotation(tilt) @ v`` about y for many vectors and tilts at once: ``vectors`` is ``tilt_rad.shape`` × 3,
+    the result too (each component written out, so it matches the matrix product)."""
+    c, s = np.cos(tilt_rad), np.sin(tilt_rad)
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    return np.stack([c * x + s * z, y, c * z - s * x], axis=-1)
 
 
 def world_up(tilt_rad: float, tilt_axis: TiltAxis = "y") -> FloatArray:
