@@ -101,7 +101,8 @@ vision-retrain: venv
 	nice -n 10 $(PY) -m labpour.vision.retrain --count 5451 --sde-minutes 120 --lve-minutes 30
 
 # The level reader's renders (600 views of the catalogue, 1,000 from the cell camera's mount and 200 from its
-# two sides of the media bottle and flask at the twin's 8 spp: about 90 min on two shared cores; resumable),
+# two sides of the media bottle and flask at the twin's 8 spp: 44 min on two cores shared with other work, each
+# folder's generate_summary.json says how long; resumable),
 # then its training and export (about 15 min).
 vision-data: venv
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level --count 600 --workers 2

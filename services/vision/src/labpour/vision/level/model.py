@@ -7,9 +7,18 @@ differently) and their spread across the row, plus the share of the row inside t
 above and below it. The output is one logit per row; their softmax is the distribution of the fill
 height over the rows. Summarising before convolving keeps the model small enough to train on a CPU
 in minutes.
+
+Two options change what a row's summary holds (:class:`LevelOptions`): ``liquid_probability=False`` leaves the
+SDE's liquid probability out (the strip still carries it; the model does not read it), and ``column_stem=True``
+adds a small 2-D convolution over rows and columns before the summary, whose mean and maximum over the row join
+it: on the rectified wall the liquid line is straight across the columns, while reflections and the lines of
+the near wall and the background cross the strip as curves.
 """
 
 from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -18,13 +27,39 @@ from labpour.vision.level.strips import COLUMNS
 
 COLUMN_GROUPS = 4
 INSIDE_CHANNEL = 3  # strips.CHANNELS: 0-2 colour, 3 inside the image, 4 liquid probability
-READ_CHANNELS = 4
-ROW_FEATURES = READ_CHANNELS * COLUMN_GROUPS + READ_CHANNELS + 1
+COLUMN_STEM_CHANNELS = 16
 
 
-def row_features(strips: torch.Tensor) -> torch.Tensor:
-    """N × CHANNELS × ROWS × COLUMNS → N × ROW_FEATURES × ROWS."""
-    read = torch.cat([strips[:, :INSIDE_CHANNEL], strips[:, INSIDE_CHANNEL + 1 :]], dim=1)
+@dataclass(frozen=True)
+class LevelOptions:
+    liquid_probability: bool = True
+    column_stem: bool = False
+
+    @property
+    def read_channels(self) -> int:
+        """Strip channels summarised per row: the colour, and the liquid probability when read."""
+        return INSIDE_CHANNEL + int(self.liquid_probability)
+
+    @property
+    def row_features(self) -> int:
+        stem = 2 * COLUMN_STEM_CHANNELS if self.column_stem else 0
+        return self.read_channels * COLUMN_GROUPS + self.read_channels + 1 + stem
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def read_channels(strips: torch.Tensor, options: LevelOptions) -> torch.Tensor:
+    """The channels a row summary reads: colour (and the liquid probability), not the inside flag."""
+    parts = [strips[:, :INSIDE_CHANNEL]]
+    if options.liquid_probability:
+        parts.append(strips[:, INSIDE_CHANNEL + 1 :])
+    return torch.cat(parts, dim=1)
+
+
+def row_features(strips: torch.Tensor, options: LevelOptions = LevelOptions()) -> torch.Tensor:
+    """N × CHANNELS × ROWS × COLUMNS → N × (options.row_features without the stem's) × ROWS."""
+    read = read_channels(strips, options)
     n, c, rows, _ = read.shape
     groups = read.reshape(n, c, rows, COLUMN_GROUPS, COLUMNS // COLUMN_GROUPS).mean(dim=4)
     groups = groups.permute(0, 1, 3, 2).reshape(n, c * COLUMN_GROUPS, rows)
@@ -49,18 +84,47 @@ class _DilatedBlock(nn.Module):
         return torch.relu(x + self.body(x))
 
 
-class LevelNet(nn.Module):
-    def __init__(self, channels: int = 48, dropout: float = 0.2) -> None:
+class _ColumnStem(nn.Module):
+    """Two 2-D convolutions over rows × columns of the strip (colour and inside flag, and the liquid probability
+    when read), then each output channel's mean and maximum over a row."""
+
+    def __init__(self, in_channels: int) -> None:
         super().__init__()
+        c = COLUMN_STEM_CHANNELS
+        self.body = nn.Sequential(
+            nn.Conv2d(in_channels, c, (5, 3), padding=(2, 1), bias=False),
+            nn.BatchNorm2d(c),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c, c, 3, padding=1, bias=False),
+            nn.BatchNorm2d(c),
+            nn.ReLU(inplace=True),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.body(x)
+        return torch.cat([y.mean(dim=3), y.amax(dim=3)], dim=1)
+
+
+class LevelNet(nn.Module):
+    def __init__(self, channels: int = 48, dropout: float = 0.2, options: LevelOptions = LevelOptions()) -> None:
+        super().__init__()
+        self.options = options
+        self.column_stem = _ColumnStem(options.read_channels + 1) if options.column_stem else None
         self.stem = nn.Sequential(
-            nn.Conv1d(ROW_FEATURES, channels, 5, padding=2, bias=False), nn.BatchNorm1d(channels), nn.ReLU(inplace=True)
+            nn.Conv1d(options.row_features, channels, 5, padding=2, bias=False),
+            nn.BatchNorm1d(channels),
+            nn.ReLU(inplace=True),
         )
         self.rows = nn.Sequential(*[_DilatedBlock(channels, d, dropout) for d in (1, 2, 4, 8, 16, 1)])
         self.head = nn.Conv1d(channels, 1, 1)
 
     def forward(self, strips: torch.Tensor) -> torch.Tensor:
         """``strips``: N × CHANNELS × ROWS × COLUMNS → N × ROWS logits."""
-        logits: torch.Tensor = self.head(self.rows(self.stem(row_features(strips)))).squeeze(1)
+        features = row_features(strips, self.options)
+        if self.column_stem is not None:
+            inside = strips[:, INSIDE_CHANNEL : INSIDE_CHANNEL + 1]
+            features = torch.cat([features, self.column_stem(torch.cat([read_channels(strips, self.options), inside], 1))], 1)
+        logits: torch.Tensor = self.head(self.rows(self.stem(features))).squeeze(1)
         return logits
 
 

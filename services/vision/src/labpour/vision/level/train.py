@@ -26,7 +26,7 @@ from torch import nn
 
 from labpour.render.camera import CameraPose, Intrinsics
 from labpour.vision.level import data, strips
-from labpour.vision.level.model import LevelEnsemble, LevelNet
+from labpour.vision.level.model import LevelEnsemble, LevelNet, LevelOptions
 from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_and_interval
 
 STRIP_VERSION = 4
@@ -289,6 +289,10 @@ def export_onnx(model: nn.Module, path: Path) -> None:
     )
 
 
+def model_options(args: argparse.Namespace) -> LevelOptions:
+    return LevelOptions(liquid_probability=not args.no_liquid_probability, column_stem=args.column_stem)
+
+
 def train_member(
     args: argparse.Namespace, member: int, folder: Path, train_set: dict[str, Any], test_set: dict[str, Any]
 ) -> tuple[nn.Module, list[dict[str, Any]]]:
@@ -296,7 +300,7 @@ def train_member(
     seed = args.seed + member
     torch.manual_seed(seed)
     folder.mkdir(parents=True, exist_ok=True)
-    model = LevelNet()
+    model = LevelNet(options=model_options(args))
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     steps_per_epoch = math.ceil(len(train_set["x"]) / args.batch_size)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
@@ -308,6 +312,9 @@ def train_member(
     checkpoint_path = folder / "checkpoint.pt"
     if checkpoint_path.is_file():
         state = torch.load(checkpoint_path, weights_only=False)
+        trained_as = model_options(argparse.Namespace(**{"no_liquid_probability": False, "column_stem": False} | state["args"]))
+        if trained_as != model.options:
+            raise SystemExit(f"{checkpoint_path} was trained as {trained_as}, not {model.options}: use another --out")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -368,6 +375,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="train only this member and stop (one process per member runs them side by side; a run without "
         "--member then finds them trained, and reports and exports the ensemble)",
+    )
+    parser.add_argument(
+        "--no-liquid-probability", action="store_true", help="the model does not read the SDE's liquid probability"
+    )
+    parser.add_argument(
+        "--column-stem", action="store_true", help="a 2-D convolution over rows and columns before the row summary"
     )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--export", type=Path, default=None, help="models folder to write level.onnx and manifest into")
@@ -430,6 +443,7 @@ def main(argv: list[str] | None = None) -> int:
             "columns": strips.COLUMNS,
             "strip_version": STRIP_VERSION,
             "members": args.members,
+            "model": model_options(args).to_dict(),
             "interval_calibration": metrics["calibration"],
             "held_out": {k: metrics["all"][k] for k in ("n", "mape_pct", "median_ape_pct", "height_mae_mm", "coverage_90")},
             "coverage_check_half": metrics["coverage_check_half"],
