@@ -4,17 +4,20 @@
 
 Both plannable pairs, a spread of start volumes and targets, both methods, spill limits, and requests the pool
 cannot answer (422). Rewrite the file only when the plans are meant to change (a grown pool, a new model); the
-test compares every answer to it to 1e-9.
+test compares every answer to it to 1e-9 on a machine whose floating-point paths are those it was recorded with
+(:func:`floating_point_signature`), and more loosely elsewhere.
 """
 
 from __future__ import annotations
 
 import json
+import platform
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 
 from labpour.core.testing import serve_app
 from labpour.planner.app import create_app
@@ -73,6 +76,21 @@ def recorded_answer(resp: httpx.Response) -> dict[str, Any]:
     return {"status": 200, **{k: body[k] for k in PLAN_FIELDS}, **{k: body["uncertainty"][k] for k in UNCERTAINTY_FIELDS}}
 
 
+def floating_point_signature() -> dict[str, Any]:
+    """What decides the last bits of the planner's numpy arithmetic here: numpy's version and the SIMD extensions
+    its vectorised loops dispatch to on this CPU (exp, sums and products take other paths with AVX-512 than
+    without), and the machine's architecture."""
+    from numpy._core import _multiarray_umath as umath
+
+    features = getattr(umath, "__cpu_features__", {})
+    dispatch = getattr(umath, "__cpu_dispatch__", [])
+    return {
+        "numpy": np.__version__,
+        "machine": platform.machine(),
+        "simd_dispatched": sorted(name for name in dispatch if features.get(name)),
+    }
+
+
 def main() -> None:
     with tempfile.TemporaryDirectory() as state:
         settings = PlannerSettings(state_dir=Path(state), pool_dir=shipped_pool_dir(), log_level="WARNING")
@@ -80,7 +98,8 @@ def main() -> None:
             requests = plan_requests(client.get("/containers").json())
             cases = [{"request": body, "answer": recorded_answer(client.post("/plan-pour", json=body))} for body in requests]
             pool_hash = client.get("/pool").json()["pool_hash"]
-    FIXTURE.write_text(json.dumps({"pool_hash": pool_hash, "cases": cases}, indent=1) + "\n", encoding="utf-8")
+    fixture = {"pool_hash": pool_hash, "recorded_on": floating_point_signature(), "cases": cases}
+    FIXTURE.write_text(json.dumps(fixture, indent=1) + "\n", encoding="utf-8")
     ok = sum(c["answer"]["status"] == 200 for c in cases)
     print(f"{len(cases)} requests ({ok} planned, {len(cases) - ok} refused) -> {FIXTURE}")
 

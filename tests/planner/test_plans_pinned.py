@@ -1,4 +1,5 @@
-"""The planner's answers to a fixed set of requests stay what they were when they were recorded (to 1e-9).
+"""The planner's answers to a fixed set of requests stay what they were when they were recorded (to 1e-9 on a
+machine with the recording's floating-point paths, to 1e-3 on another).
 
 The fixture (``tests/planner/data/plans.json``, written by ``python -m tests.planner.plan_fixture``) holds both
 pairs, start volumes across the covered range, targets from 4 to 98 % of the start, both methods and the default,
@@ -11,10 +12,15 @@ import json
 
 import pytest
 
-from tests.planner.plan_fixture import FIXTURE, plan_requests, recorded_answer
+from tests.planner.plan_fixture import FIXTURE, floating_point_signature, plan_requests, recorded_answer
 
-TOLERANCE = 1e-9
 PINNED = json.loads(FIXTURE.read_text(encoding="utf-8"))
+SAME_MACHINE_TOLERANCE = 1e-9
+# On a CPU whose vectorised paths differ (AVX-512 or not, another numpy), the last bits of the kernel weights and
+# sums differ, and the simplex carries them to its end point: two CPUs gave stop angles up to 2.2e-5° and predicted
+# spills up to 2.1e-4 mL apart on 2 of the 273 plans, every other plan within 1e-9.
+OTHER_MACHINE_TOLERANCE = 1e-3
+TOLERANCE = SAME_MACHINE_TOLERANCE if PINNED.get("recorded_on") == floating_point_signature() else OTHER_MACHINE_TOLERANCE
 
 
 def assert_same(got: object, want: object, where: str) -> None:
