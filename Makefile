@@ -114,7 +114,8 @@ vision-data: venv
 
 vision-level: vision-data
 	nice -n 10 $(PY) -m labpour.vision.level.train --data var/vision/level var/vision/level-cell var/vision/level-twin \
-		--out var/vision/runs/level --epochs 30 --members 3 --export services/vision/src/labpour/vision/models
+		--out var/vision/runs/level --epochs 30 --members 3 --no-liquid-probability --column-stem \
+		--export services/vision/src/labpour/vision/models
 
 # Extend the SPlisHSPlasH pour pool and export it into the planner package (docs/planner.md).
 planner-pool: venv

@@ -264,11 +264,13 @@ def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path,
 
     from labpour.vision.level import strips
     from labpour.vision.level.estimator import LevelEstimator
-    from labpour.vision.level.model import LevelNet
+    from labpour.vision.level.model import LevelNet, LevelOptions
 
     data, run, models = level_folder, tmp_path / "run", tmp_path / "models"
     shutil.copytree(MODELS_DIR, models)
     train = [sys.executable, "-m", "labpour.vision.level.train", "--data", str(data), "--out", str(run), "--members", "2"]
+    train += ["--no-liquid-probability", "--column-stem"]  # as make vision-level trains the shipped reader
+    options = LevelOptions(liquid_probability=False, column_stem=True)
     subprocess.run([*train, "--epochs", "1", "--batch-size", "8", "--member", "1"], check=True, capture_output=True)
     assert (run / "member-1" / "checkpoint.pt").is_file() and not (run / "member-0").exists()
     subprocess.run([*train, "--epochs", "1", "--batch-size", "8"], check=True, capture_output=True)
@@ -281,7 +283,7 @@ def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path,
     assert sorted((h["member"], h["epoch"]) for h in history) == [(0, 1), (1, 1)]
     members = []
     for k in range(2):
-        member = LevelNet()
+        member = LevelNet(options=options)
         member.load_state_dict(torch.load(run / f"member-{k}" / "checkpoint.pt", weights_only=False)["model"])
         members.append(member.eval())
     x = torch.randn(3, strips.CHANNELS, strips.ROWS, strips.COLUMNS)
@@ -290,5 +292,6 @@ def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path,
     session = ort.InferenceSession(str(models / "level.onnx"), providers=["CPUExecutionProvider"])
     served = session.run(None, {"strips": x.numpy()})[0]
     assert np.allclose(served, expected, atol=1e-4)
-    assert json.loads((models / "manifest.json").read_text())["level"]["members"] == 2
+    entry = json.loads((models / "manifest.json").read_text())["level"]
+    assert entry["members"] == 2 and entry["model"] == {"liquid_probability": False, "column_stem": True}
     LevelEstimator(models)
