@@ -30,7 +30,7 @@ class ResultLog:
         RESULTS.mkdir(parents=True, exist_ok=True)
         path = RESULTS / f"{self.name}.md"
         origin = provenance(ROOT)
-        command = shlex.join(["python", "-m", *_module_and_args()])
+        command = invocation()
         head = [
             f"# {self.title}",
             "",
@@ -47,7 +47,8 @@ class ResultLog:
         return path
 
 
-def _module_and_args() -> list[str]:
+def invocation() -> str:
+    """The command line that runs this benchmark, as ``python -m <module> <arguments>``."""
     main = sys.modules["__main__"]
     spec = getattr(main, "__spec__", None)
-    return [spec.name if spec is not None else sys.argv[0], *sys.argv[1:]]
+    return shlex.join(["python", "-m", spec.name if spec is not None else sys.argv[0], *sys.argv[1:]])

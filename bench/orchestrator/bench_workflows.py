@@ -1,6 +1,7 @@
 """Workflows A, B, C on the twin in ``max`` mode: wall time, simulated robot time at real speeds,
 completion rate. Resumable: results go line by line to var/bench/orchestrator/workflows.jsonl
-(``--fresh`` starts over); a summary is written to workflows.md next to it.
+(``--fresh`` starts over); the summary, with date, commit, machine and arguments, is written to
+bench/results/orchestrator-workflows.md (and .json).
 
 B and C pour ``--media-ml`` of media (default 30 mL, to keep runs short; the workflows' own default is 60 mL,
 which the demo pours) and ``--wash-ml``.
@@ -14,8 +15,11 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from typing import Any
 
-from bench.orchestrator.common import OUT, Lims, append, load, start
+from bench.orchestrator.common import OUT, Lims, append, arguments, load, start, write_json, write_results
+from labpour.core.provenance import machine
+from labpour.core.stack import REPO_ROOT
 from labpour.orchestrator.report import PAPER_WORKFLOW_S
 
 ALIASES = {"a": "analyze-growth", "b": "change-media", "c": "passage"}
@@ -30,6 +34,7 @@ def main() -> None:
     parser.add_argument("--wash-ml", type=float, default=30.0, help="washing solution poured in B and C")
     parser.add_argument("--fresh", action="store_true")
     args = parser.parse_args()
+    started_on = machine()
     pours = {"media_ml": args.media_ml, "wash_ml": args.wash_ml}
     results = OUT / "workflows.jsonl"
     if args.fresh:
@@ -66,7 +71,12 @@ def main() -> None:
         finally:
             stack.down()
     rows = load(results)
+    figures: dict[str, Any] = {"arguments": vars(args), "workflows": {}}
     lines = [
+        arguments(args),
+        f"{len(rows)} runs in var/bench/orchestrator/workflows.jsonl; wall time in `max` mode on this machine, "
+        "simulated robot time at real speeds.",
+        "",
         "| workflow | parameters | runs | completed | wall s (max mode), mean / min / max | "
         "simulated robot s, mean ± sd | paper s | paper completion |",
         "|---|---|---|---|---|---|---|---|",
@@ -89,15 +99,25 @@ def main() -> None:
             f"| {workflow} | {'; '.join(used)} | {len(mine)} | {len(ok)} ({100 * len(ok) / len(mine):.0f} %) | "
             f"{wall} | {sim} | {PAPER_WORKFLOW_S[workflow]} | {PAPER_COMPLETION[workflow]} % |"
         )
+        figures["workflows"][workflow] = {
+            "parameters": used,
+            "runs": len(mine),
+            "completed": len(ok),
+            "wall_s": {"mean": statistics.mean(walls), "min": min(walls), "max": max(walls)} if walls else None,
+            "simulated_s": {"mean": statistics.mean(sims), "sd": sd} if sims else None,
+            "paper_s": PAPER_WORKFLOW_S[workflow],
+            "paper_completion_percent": PAPER_COMPLETION[workflow],
+        }
         for r in mine:
             if r["status"] != "finishedSuccessfully":
                 where = f" at {r['stopped_at']}" if r.get("stopped_at") else ""
                 failures.append(f"- {workflow} #{r['i']}: {r['status']}{where} after {r['wall_s']:.1f} s: {r['reason']}")
     if failures:
         lines += ["", "Not completed:", *failures]
-    table = "\n".join(lines)
-    (OUT / "workflows.md").write_text("# Workflows on the twin (max mode)\n\n" + table + "\n")
-    print(table)
+    print("\n".join(lines))
+    path = write_results("orchestrator-workflows", "Workflows on the twin (max mode)", None, lines, started_on)
+    write_json("orchestrator-workflows", figures, started_on)
+    print(f"written to {path.relative_to(REPO_ROOT)} and .json")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from typing import Any
 
 import httpx
 
+from bench.results import invocation
 from labpour.core.provenance import provenance
 from labpour.core.stack import REPO_ROOT, Stack
 from labpour.orchestrator.demo import demo_stack
@@ -76,8 +77,9 @@ def append(path: Path, row: dict[str, Any]) -> None:
 RESULTS = REPO_ROOT / "bench" / "results"
 
 
-def write_results(name: str, title: str, command: str, lines: list[str], started_on: str) -> Path:
-    """Write bench/results/<name>.md: what ran, when, on which commit and machine, then ``lines``."""
+def write_results(name: str, title: str, command: str | None, lines: list[str], started_on: str) -> Path:
+    """Write bench/results/<name>.md: what ran, when, on which commit and machine, then ``lines``.
+    ``command`` None: the command line this process was started with."""
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.md"
     origin = provenance(REPO_ROOT)
@@ -88,11 +90,25 @@ def write_results(name: str, title: str, command: str, lines: list[str], started
         f"- commit: {origin['commit']}",
         f"- machine at the start: {started_on}",
         f"- machine at the end: {origin['machine']}",
-        f"- command: `{command}`",
+        f"- command: `{command or invocation()}`",
         "",
     ]
     path.write_text("\n".join(head + lines) + "\n")
     return path
+
+
+def write_json(name: str, figures: dict[str, Any], started_on: str) -> Path:
+    """Write bench/results/<name>.json: the figures beside the same provenance as ``write_results``."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    origin = {**provenance(REPO_ROOT), "machine_at_start": started_on, "command": invocation()}
+    path.write_text(json.dumps({**origin, **figures}, indent=1) + "\n")
+    return path
+
+
+def arguments(args: Any) -> str:
+    """A benchmark's arguments, defaults included, as a results line (so a reduced ``--runs`` shows)."""
+    return "Arguments: " + ", ".join(f"{k}={v}" for k, v in sorted(vars(args).items())) + "."
 
 
 def cpu_seconds(pid: int) -> float:
