@@ -12,7 +12,7 @@ target, how the spread falls with the hold (the stop angle set so the nominal mo
 including holds longer than the pool simulated. Last, the same with the balance under the flask holder: the
 dose as the orchestrator pours it (``labpour.orchestrator.dosing`` at its default settings: a first pour below
 the target, weighed top-ups), each pour with its own draw of the variations. No network, no services; a few
-minutes.
+minutes. Written, with date, commit, machine and the arguments, to bench/results/orchestrator-pour-floor.md.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from bench.results import ResultLog
 from labpour.gateway.calibrate_pour import PoolPour, load_pool, replay, scene_of
 from labpour.gateway.pour import PourParameters
 from labpour.orchestrator.dosing import DosingRule
@@ -100,15 +101,18 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    title = "The least pour error the twin allows: the planner's plans replayed in its pour model"
+    log = ResultLog("orchestrator-pour-floor", title)
+    log.print(f"Arguments: {', '.join(f'{k}={v}' for k, v in sorted(vars(args).items()))}.")
     planner = Planner(Pool.load(shipped_pool_dir()))
     pool = load_pool(shipped_pool_dir())
     template = next(p for p in pool.pours if p.container == args.container)
     scene = scene_of(pool, template)
     nominal = PourParameters.nominal(args.container)
     rng = np.random.default_rng(args.seed)
-    print(f"{args.container} → {RECEIVER}, pool scene, {args.draws} draws of the per-pour variations per plan\n")
-    print("| target mL | start mL | stop ° | hold s | nominal received mL | with draws: mean ± sd mL |")
-    print("|---|---|---|---|---|---|")
+    log.print(f"{args.container} → {RECEIVER}, pool scene, {args.draws} draws of the per-pour variations per plan\n")
+    log.print("| target mL | start mL | stop ° | hold s | nominal received mL | with draws: mean ± sd mL |")
+    log.print("|---|---|---|---|---|---|")
     summary = []
     for target in (float(t) for t in args.targets.split(",")):
         nominal_errors, drawn_errors = [], []
@@ -118,39 +122,37 @@ def main() -> None:
             drawn = [received(pour, PourParameters.randomised(rng, args.container), scene) for _ in range(args.draws)]
             nominal_errors.append(at_nominal - target)
             drawn_errors += [d - target for d in drawn]
-            print(
+            log.print(
                 f"| {target:g} | {start:g} | {plan.stop_angle_deg:.2f} | {plan.hold_s:.2f} | {at_nominal:.1f} | "
                 f"{statistics.mean(drawn):.1f} ± {statistics.pstdev(drawn):.1f} |",
-                flush=True,
             )
         summary.append(
             (target, float(np.sqrt(np.mean(np.square(nominal_errors)))), float(np.sqrt(np.mean(np.square(drawn_errors)))))
         )
-    print("\n| target mL | RMSE nominal mL | RMSE with the per-pour draws mL |")
-    print("|---|---|---|")
+    log.print("\n| target mL | RMSE nominal mL | RMSE with the per-pour draws mL |")
+    log.print("|---|---|---|")
     for target, at_nominal, with_draws in summary:
-        print(f"| {target:g} | {at_nominal:.2f} | {with_draws:.2f} |")
+        log.print(f"| {target:g} | {at_nominal:.2f} | {with_draws:.2f} |")
 
     start, target = 400.0, float(args.targets.split(",")[-1])
-    print(
+    log.print(
         f"\nSpread against the hold, {start:g} mL → {target:g} mL (the pool simulated holds up to "
         f"{max(p.hold_s for p in pool.pours if p.container == args.container):g} s):\n"
     )
-    print("| hold s | stop ° | with draws: mean ± sd mL |")
-    print("|---|---|---|")
+    log.print("| hold s | stop ° | with draws: mean ± sd mL |")
+    log.print("|---|---|---|")
     for hold in (1.0, 2.0, 4.0, 8.0, 16.0):
         pour = replace(template, start_volume_ml=start, hold_s=hold, angular_speed_deg_s=15.0)
         pour = replace(pour, stop_angle_deg=angle_for(pour, target, nominal, scene))
         drawn = [received(pour, PourParameters.randomised(rng, args.container), scene) for _ in range(args.draws)]
-        print(
+        log.print(
             f"| {hold:g} | {pour.stop_angle_deg:.2f} | {statistics.mean(drawn):.1f} ± {statistics.pstdev(drawn):.1f} |",
-            flush=True,
         )
 
     rule = DosingRule()
-    print(f"\nWith the balance: {rule}, {args.draws} doses per start\n")
-    print("| target mL | RMSE mL | mean error mL | max abs error mL | pours per dose | open-loop RMSE (above) mL |")
-    print("|---|---|---|---|---|---|")
+    log.print(f"\nWith the balance: {rule}, {args.draws} doses per start\n")
+    log.print("| target mL | RMSE mL | mean error mL | max abs error mL | pours per dose | open-loop RMSE (above) mL |")
+    log.print("|---|---|---|---|---|---|")
     for target, _, with_draws in summary:
         errors, pours = [], []
         for start in (float(s) for s in args.starts.split(",")):
@@ -158,11 +160,11 @@ def main() -> None:
                 got, n = dosed(planner, template, scene, rule, args.container, start, target, rng)
                 errors.append(got - target)
                 pours.append(n)
-        print(
+        log.print(
             f"| {target:g} | {float(np.sqrt(np.mean(np.square(errors)))):.2f} | {statistics.mean(errors):+.2f} | "
             f"{max(map(abs, errors)):.2f} | {statistics.mean(pours):.2f} | {with_draws:.2f} |",
-            flush=True,
         )
+    log.write()
 
 
 if __name__ == "__main__":
