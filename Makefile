@@ -114,7 +114,7 @@ vision-data: venv
 
 vision-level: vision-data
 	nice -n 10 $(PY) -m labpour.vision.level.train --data var/vision/level var/vision/level-cell var/vision/level-twin \
-		--out var/vision/runs/level --epochs 30 --members 3 --no-liquid-probability --column-stem \
+		--out var/vision/runs/level --epochs 30 --members 3 --no-liquid-probability --column-stem --calibrate-on level-cell \
 		--export services/vision/src/labpour/vision/models
 
 # Extend the SPlisHSPlasH pour pool and export it into the planner package (docs/planner.md).

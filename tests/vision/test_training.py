@@ -269,7 +269,7 @@ def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path,
     data, run, models = level_folder, tmp_path / "run", tmp_path / "models"
     shutil.copytree(MODELS_DIR, models)
     train = [sys.executable, "-m", "labpour.vision.level.train", "--data", str(data), "--out", str(run), "--members", "2"]
-    train += ["--no-liquid-probability", "--column-stem"]  # as make vision-level trains the shipped reader
+    train += ["--no-liquid-probability", "--column-stem", "--calibrate-on", "level-small"]  # as make vision-level
     options = LevelOptions(liquid_probability=False, column_stem=True)
     subprocess.run([*train, "--epochs", "1", "--batch-size", "8", "--member", "1"], check=True, capture_output=True)
     assert (run / "member-1" / "checkpoint.pt").is_file() and not (run / "member-0").exists()

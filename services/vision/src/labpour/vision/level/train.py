@@ -358,8 +358,8 @@ def main(argv: list[str] | None = None) -> int:
         type=Path,
         nargs="+",
         default=[Path("var/vision/level"), Path("var/vision/level-cell"), Path("var/vision/level-twin")],
-        help="sample folders (python -m labpour.vision.level.data); the first one's held-out split "
-        "calibrates the interval, every folder's is reported",
+        help="sample folders (python -m labpour.vision.level.data); every folder's held-out split is reported, "
+        "one's calibrates the interval (--calibrate-on)",
     )
     parser.add_argument("--out", type=Path, default=Path("var/vision/runs/level"))
     parser.add_argument("--epochs", type=int, default=30)
@@ -382,6 +382,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--column-stem", action="store_true", help="a 2-D convolution over rows and columns before the row summary"
     )
+    parser.add_argument(
+        "--calibrate-on",
+        default=None,
+        help="name of the --data folder whose held-out split fits the interval's temperature (default: the first); "
+        "the views of the camera the reader serves",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--export", type=Path, default=None, help="models folder to write level.onnx and manifest into")
     args = parser.parse_args(argv)
@@ -397,7 +403,10 @@ def main(argv: list[str] | None = None) -> int:
     parts = [build_strips(folder, "train", run, args.copies, args.seed) for folder in folders]
     train_set = {"x": np.concatenate([p["x"] for p in parts]), "row": np.concatenate([p["row"] for p in parts])}
     tests = {folder.name: build_strips(folder, "test", run, 1, args.seed) for folder in folders}
-    test_set = tests[folders[0].name]
+    test_set = tests[folders[0].name]  # followed epoch by epoch
+    calibrate_on = args.calibrate_on or folders[0].name
+    if calibrate_on not in tests:
+        parser.error(f"--calibrate-on {calibrate_on!r} is not one of the --data folders ({', '.join(tests)})")
     held_out = ", ".join(f"{name} {len(part['x'])}" for name, part in tests.items())
     print(f"train strips {len(train_set['x'])}, held-out {held_out}", flush=True)
 
@@ -412,12 +421,15 @@ def main(argv: list[str] | None = None) -> int:
         history += [{"member": member, **record} for record in member_history]
     (run / "history.json").write_text(json.dumps(history, indent=1))
     model = LevelEnsemble(members)
-    metrics = evaluate(predict_logits(model, test_set["x"]), test_set["row"], test_set["metas"])
+    calibration_set = tests[calibrate_on]
+    metrics = evaluate(predict_logits(model, calibration_set["x"]), calibration_set["row"], calibration_set["metas"])
     calibration = IntervalCalibration(metrics["calibration"]["temperature"])
-    context = run_context(folders[0])
+    context = run_context(next(folder for folder in folders if folder.name == calibrate_on))
     report = results_markdown(metrics, context)
     others = {}
-    for name, part in list(tests.items())[1:]:
+    for name, part in tests.items():
+        if name == calibrate_on:
+            continue
         others[name] = evaluate(predict_logits(model, part["x"]), part["row"], part["metas"], calibration)
         report += "\n" + results_markdown(others[name], run_context(Path(name))).replace(
             "# Level reader: held-out renders", f"## Held-out views of `{name}` (the interval as calibrated above)"
