@@ -7,6 +7,7 @@ from __future__ import annotations
 import shlex
 import sys
 from pathlib import Path
+from typing import Any
 
 from labpour.core.provenance import machine, provenance
 
@@ -52,3 +53,8 @@ def invocation() -> str:
     main = sys.modules["__main__"]
     spec = getattr(main, "__spec__", None)
     return shlex.join(["python", "-m", spec.name if spec is not None else sys.argv[0], *sys.argv[1:]])
+
+
+def arguments(args: Any) -> str:
+    """A benchmark's arguments, defaults included, as a results line (so a reduced ``--runs`` shows)."""
+    return "Arguments: " + ", ".join(f"{k}={v}" for k, v in sorted(vars(args).items())) + "."

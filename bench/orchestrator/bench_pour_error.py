@@ -37,7 +37,8 @@ import statistics
 import time
 from typing import Any
 
-from bench.orchestrator.common import OUT, Lims, append, arguments, load, start, write_json, write_results
+from bench.orchestrator.common import OUT, Lims, append, load, start, write_json, write_results
+from bench.results import arguments
 from labpour.core.provenance import machine
 from labpour.core.stack import REPO_ROOT
 from labpour.orchestrator.report import doses

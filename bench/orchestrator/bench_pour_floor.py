@@ -23,7 +23,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from bench.results import ResultLog
+from bench.results import ResultLog, arguments
 from labpour.gateway.calibrate_pour import PoolPour, load_pool, replay, scene_of
 from labpour.gateway.pour import PourParameters
 from labpour.orchestrator.dosing import DosingRule
@@ -103,7 +103,7 @@ def main() -> None:
     args = ap.parse_args()
     title = "The least pour error the twin allows: the planner's plans replayed in its pour model"
     log = ResultLog("orchestrator-pour-floor", title)
-    log.print(f"Arguments: {', '.join(f'{k}={v}' for k, v in sorted(vars(args).items()))}.")
+    log.print(arguments(args))
     planner = Planner(Pool.load(shipped_pool_dir()))
     pool = load_pool(shipped_pool_dir())
     template = next(p for p in pool.pours if p.container == args.container)

@@ -106,11 +106,6 @@ def write_json(name: str, figures: dict[str, Any], started_on: str) -> Path:
     return path
 
 
-def arguments(args: Any) -> str:
-    """A benchmark's arguments, defaults included, as a results line (so a reduced ``--runs`` shows)."""
-    return "Arguments: " + ", ".join(f"{k}={v}" for k, v in sorted(vars(args).items())) + "."
-
-
 def cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of a process so far (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()

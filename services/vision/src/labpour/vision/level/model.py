@@ -57,15 +57,14 @@ def read_channels(strips: torch.Tensor, options: LevelOptions) -> torch.Tensor:
     return torch.cat(parts, dim=1)
 
 
-def row_features(strips: torch.Tensor, options: LevelOptions = LevelOptions()) -> torch.Tensor:
-    """N × CHANNELS × ROWS × COLUMNS → N × (options.row_features without the stem's) × ROWS."""
-    read = read_channels(strips, options)
+def row_features(read: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+    """The row summary of the channels read (N × C × ROWS × COLUMNS, :func:`read_channels`) and the inside flag
+    (N × 1 × ROWS × COLUMNS): N × (C × COLUMN_GROUPS + C + 1) × ROWS."""
     n, c, rows, _ = read.shape
     groups = read.reshape(n, c, rows, COLUMN_GROUPS, COLUMNS // COLUMN_GROUPS).mean(dim=4)
     groups = groups.permute(0, 1, 3, 2).reshape(n, c * COLUMN_GROUPS, rows)
     spread = read.std(dim=3)
-    inside = strips[:, INSIDE_CHANNEL : INSIDE_CHANNEL + 1].mean(dim=3)
-    return torch.cat([groups, spread, inside], dim=1)
+    return torch.cat([groups, spread, inside.mean(dim=3)], dim=1)
 
 
 class _DilatedBlock(nn.Module):
@@ -120,10 +119,10 @@ class LevelNet(nn.Module):
 
     def forward(self, strips: torch.Tensor) -> torch.Tensor:
         """``strips``: N × CHANNELS × ROWS × COLUMNS → N × ROWS logits."""
-        features = row_features(strips, self.options)
+        read, inside = read_channels(strips, self.options), strips[:, INSIDE_CHANNEL : INSIDE_CHANNEL + 1]
+        features = row_features(read, inside)
         if self.column_stem is not None:
-            inside = strips[:, INSIDE_CHANNEL : INSIDE_CHANNEL + 1]
-            features = torch.cat([features, self.column_stem(torch.cat([read_channels(strips, self.options), inside], 1))], 1)
+            features = torch.cat([features, self.column_stem(torch.cat([read, inside], dim=1))], dim=1)
         logits: torch.Tensor = self.head(self.rows(self.stem(features))).squeeze(1)
         return logits
 
