@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
 
@@ -61,6 +62,39 @@ def test_renderer_rejects_bad_arguments():
     with pytest.raises(KeyError) as err:
         render_container_view("Beaker_9L", 10.0, seed=0)
     assert "Duran_250mL" in str(err.value)
+
+
+def test_a_backdrop_evens_the_field_behind_the_wall_and_changes_nothing_else():
+    """The level camera's mat and panel: the pixels round the vessel turn even, the vessel and liquid stay as
+    drawn from the seed (their masks and depths are the same), and a bad name is refused."""
+    kwargs = {"seed": 0, "distance_m": 0.3, "width": 80, "height": 60, "spp": 16, "method": "raster", "elevation_deg": 45}
+    plain = render_container_view("Gibco_500mL", 300.0, **kwargs)
+    mat = render_container_view("Gibco_500mL", 300.0, backdrop="grey", **kwargs)
+    for key in ("vessel", "liquid", "opening"):
+        assert (plain.masks[key] == mat.masks[key]).all() and (plain.depths[key] == mat.depths[key]).all()
+    around = np.zeros_like(plain.masks["vessel"])
+    rows, cols = np.nonzero(plain.masks["vessel"])
+    around[max(rows.min() - 5, 0) : rows.max() + 5, max(cols.min() - 5, 0) : cols.max() + 5] = True
+    around &= ~cv2.dilate(plain.masks["vessel"].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    # Texture, not shading: the mean difference between neighbouring pixels round the vessel (seed 0's table is
+    # patterned).
+    texture = lambda r: float(np.abs(np.diff(r.rgb.astype(float), axis=1))[around[:, 1:] & around[:, :-1]].mean())  # noqa: E731
+    assert texture(mat) < 0.5 * texture(plain), (texture(mat), texture(plain))
+    assert mat.meta["backdrop"] == "grey" and plain.meta["backdrop"] is None
+    with pytest.raises(ValueError, match="backdrop"):
+        render_container_view("Gibco_500mL", 300.0, backdrop="mirror", **kwargs)
+
+
+def test_a_folder_is_not_resumed_with_another_backdrop(tmp_path):
+    cmd = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(tmp_path), "--count", "2", "--seed", "9000"]
+    cmd += ["--vessels", "Cell_Flask_160mL", "--width", "64", "--height", "48", "--spp", "1", "--workers", "1", "--no-progress"]
+    subprocess.run([*cmd, "--backdrop", "white"], check=True, capture_output=True, text=True)
+    assert json.loads((tmp_path / "generate_summary.json").read_text())["backdrop"] == "white"
+    meta = json.loads((tmp_path / "000000.json").read_text())
+    assert meta["render"]["backdrop"] == "white"
+    again = subprocess.run([*cmd, "--count", "3"], check=False, capture_output=True, text=True)
+    assert again.returncode != 0 and "backdrop" in again.stderr
+    assert not (tmp_path / "000002.json").exists()
 
 
 @pytest.mark.parametrize("confluence", [0.0, 0.3, 0.8])

@@ -4,7 +4,8 @@ gateway's camera serves them, so both see the same world.
 Public API
 ----------
 ``render_container_view(container, volume_ml, *, seed, distance_m=None, width=640, height=480,
-spp=8, method="pbr", liquid_color=None, elevation_deg=None, azimuth_deg=None, look_at=None, focal_px=None) -> RenderResult``
+spp=8, method="pbr", liquid_color=None, elevation_deg=None, azimuth_deg=None, look_at=None, focal_px=None,
+backdrop=None) -> RenderResult``
     One RGB view of a catalogue container (a name or a ``labpour.core.containers.Container``)
     holding ``volume_ml`` of liquid, seen from above by a RealSense-D415-like colour camera at
     ``distance_m`` (0.05–0.6 m, log-uniform from the seed when ``None``) from the opening. Everything
@@ -14,6 +15,9 @@ spp=8, method="pbr", liquid_color=None, elevation_deg=None, azimuth_deg=None, lo
     ``look_at`` (a point in the container's frame) aims the camera there instead of near the opening;
     ``focal_px`` replaces the D415's focal length at this size (a crop of a larger sensor: the same
     pixels per millimetre as the full image, fewer pixels to render).
+    ``backdrop`` (``"grey"`` or ``"white"``, ``BACKDROP_REFLECTANCE``) puts a matte mat under the container
+    and a panel at its far edge from the camera, as at a level camera; it draws nothing from the seed, so the
+    rest of the scene (vessel, liquid, light, pose) is the seed's as without it.
     ``method="raster"`` is the cheap non-refractive compositor (first-hit shading of the same
     geometry) kept for comparison and previews.
 
@@ -42,9 +46,10 @@ from __future__ import annotations
 
 from labpour.render.camera import CameraPose, D415_INTRINSICS_640x480, Intrinsics
 from labpour.render.microscope import MicroscopeImage, render_microscope_image
-from labpour.render.scene import LIQUID_COLORS, RenderResult, render_container_view
+from labpour.render.scene import BACKDROP_REFLECTANCE, LIQUID_COLORS, RenderResult, render_container_view
 
 __all__ = [
+    "BACKDROP_REFLECTANCE",
     "LIQUID_COLORS",
     "CameraPose",
     "D415_INTRINSICS_640x480",

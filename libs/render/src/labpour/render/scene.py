@@ -25,6 +25,11 @@ DISTANCE_RANGE_M = (0.05, 0.6)
 NEAR_CLIP_M = 0.005
 MASK_NAMES = ("vessel", "liquid", "opening")
 METHODS = ("pbr", "raster")
+# A mounted level camera sees the container against an even field, as level inspection does: a matte mat on the
+# bench around the holder and a panel standing at its far edge. Looking down at the wall, the line of sight
+# through the far wall ends on the mat, so the liquid line is seen against it, not against the clutter behind.
+BACKDROP_REFLECTANCE = {"white": 0.8, "grey": 0.3}  # grey: a mid-grey mat, which a bright lamp does not burn out
+BACKDROP_HALF_SIZE_M = 0.25  # of the square mat centred on the container; the panel is as wide and half as high
 
 _mitsuba_lock = threading.Lock()  # Mitsuba's scalar variant is set process-wide; renders are serialised
 _mitsuba: Any = None
@@ -170,6 +175,26 @@ def _look_at(origin: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarr
     return matrix
 
 
+def _backdrop_shapes(mi: Any, foot: np.ndarray, azimuth: float, reflectance: float) -> dict[str, Any]:
+    """The mat under the container (``foot``: its axis on the table) and the panel at the mat's edge away from a
+    camera at ``azimuth``."""
+    half = BACKDROP_HALF_SIZE_M
+    bsdf = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [reflectance] * 3}}
+    mat = np.eye(4)
+    mat[:3, 3] = foot + np.array([0.0, 0.0, 1e-4])  # just above the table, so the two never fight for a pixel
+    away = -np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
+    centre = foot + half * away + np.array([0.0, 0.0, 0.5 * half])
+    panel = _look_at(centre, centre - away, np.array([0.0, 0.0, 1.0]))
+    return {
+        "mat": {"type": "rectangle", "to_world": mi.ScalarTransform4f(mat.tolist()).scale([half, half, 1.0]), "bsdf": bsdf},
+        "panel": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f(panel.tolist()).scale([half, 0.5 * half, 1.0]),
+            "bsdf": bsdf,
+        },
+    }
+
+
 def _rotation_z(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
@@ -254,10 +279,13 @@ def render_container_view(
     azimuth_deg: float | None = None,
     look_at: tuple[float, float, float] | None = None,
     focal_px: float | None = None,
+    backdrop: str | None = None,
 ) -> RenderResult:
     """Render one view; see the package docstring for the meaning of every argument."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
+    if backdrop is not None and backdrop not in BACKDROP_REFLECTANCE:
+        raise ValueError(f"backdrop must be one of {sorted(BACKDROP_REFLECTANCE)} or None, not {backdrop!r}")
     if liquid_color is not None and liquid_color not in LIQUID_COLORS:
         raise ValueError(f"liquid_color must be one of {sorted(LIQUID_COLORS)}, not {liquid_color!r}")
     if width < 8 or height < 8 or spp < 1:
@@ -356,7 +384,10 @@ def render_container_view(
             "opening": _depth_of(mi, gt_sensor, {"opening": opening_disk}, norms),
         }
         masks = {key: value > 0 for key, value in depths.items()}
-        sensor_depth = _depth_of(mi, gt_sensor, {"table": table}, norms)
+        surroundings: dict[str, Any] = {"table": table}
+        if backdrop is not None:  # it draws nothing from the seed: the rest of the scene is the same without it
+            surroundings.update(_backdrop_shapes(mi, world(np.zeros(3)), azimuth, BACKDROP_REFLECTANCE[backdrop]))
+        sensor_depth = _depth_of(mi, gt_sensor, surroundings, norms)
 
         env_radiance = (rng.uniform(0.15, 0.8) * rng.uniform(0.8, 1.0, 3)).tolist()
         lamp_size = float(rng.uniform(0.15, 0.6))
@@ -379,7 +410,7 @@ def render_container_view(
                     "int_ior": float(rng.uniform(1.49, 1.59)),
                     "alpha": float(rng.uniform(0.01, 0.06)),
                 }
-            shapes: dict[str, Any] = {"table": table, "vessel": {**vessel_shape, "bsdf": vessel_bsdf}}
+            shapes: dict[str, Any] = {**surroundings, "vessel": {**vessel_shape, "bsdf": vessel_bsdf}}
             if liquid_shape:
                 shapes["liquid"] = {
                     **liquid_shape,
@@ -408,7 +439,7 @@ def render_container_view(
                     "sensor": _sensor(mi, camera_to_world, intrinsics, spp, seed),
                     "env": {"type": "constant", "radiance": {"type": "rgb", "value": env_radiance}},
                     "lamp": lamp,
-                    "table": table,
+                    **surroundings,
                 }
             )
             linear = np.array(mi.render(scene), dtype=np.float32)
@@ -434,6 +465,7 @@ def render_container_view(
             "seed": seed,
             "spp": spp,
             "method": method,
+            "backdrop": backdrop,
             "width": width,
             "height": height,
             "seconds": time.perf_counter() - started,

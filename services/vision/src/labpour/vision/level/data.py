@@ -105,7 +105,14 @@ def plan_sample(index: int, base_seed: int, names: list[str] | None = None, view
 
 
 def render_sample(
-    out: Path, plan: dict[str, Any], *, width: int, height: int, spp: int, focal_px: float | None = None
+    out: Path,
+    plan: dict[str, Any],
+    *,
+    width: int,
+    height: int,
+    spp: int,
+    focal_px: float | None = None,
+    backdrop: str | None = None,
 ) -> dict[str, Any]:
     from PIL import Image
 
@@ -123,6 +130,7 @@ def render_sample(
         look_at=tuple(plan["look_at"]),
         focal_px=focal_px,
         azimuth_deg=plan.get("azimuth_deg"),
+        backdrop=backdrop,
     )
     stem = out / f"{plan['index']:06d}"
     Image.fromarray(result.rgb).save(stem.with_suffix(".png"), optimize=False, compress_level=6)
@@ -170,10 +178,19 @@ def complete_stems(folder: Path, split: str | None = None) -> list[Path]:
     return stems
 
 
-def _render_one(args: tuple[str, dict[str, Any], int, int, int, float]) -> float:
-    out, plan, width, height, spp, focal_px = args
+def folder_settings(folder: Path) -> dict[str, Any]:
+    """How a folder's samples were rendered (size, samples per pixel, focal length, backdrop; {} if unknown)."""
+    path = folder / "generate_summary.json"
+    if not path.is_file():
+        return {}
+    summary = json.loads(path.read_text())
+    return {k: summary.get(k) for k in ("width", "height", "spp", "focal_px", "backdrop", "base_seed")}
+
+
+def _render_one(args: tuple[str, dict[str, Any], int, int, int, float, str | None]) -> float:
+    out, plan, width, height, spp, focal_px, backdrop = args
     started = time.perf_counter()
-    render_sample(Path(out), plan, width=width, height=height, spp=spp, focal_px=focal_px)
+    render_sample(Path(out), plan, width=width, height=height, spp=spp, focal_px=focal_px, backdrop=backdrop)
     return time.perf_counter() - started
 
 
@@ -190,10 +207,16 @@ def generate(
     progress: bool = True,
     names: list[str] | None = None,
     views: ViewRanges = ViewRanges(),
+    backdrop: str | None = None,
 ) -> dict[str, Any]:
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
+    rendered_with = folder_settings(out)
+    if rendered_with and complete_stems(out):
+        wanted = {"width": width, "height": height, "spp": spp, "focal_px": focal_px, "backdrop": backdrop}
+        if {k: rendered_with.get(k) for k in wanted} != wanted:
+            raise SystemExit(f"{out} was rendered with {rendered_with}, not {wanted}: use another --out")
     names = names or container_names()
     todo = [plan_sample(i, base_seed, names, views) for i in range(count) if not (out / f"{i:06d}.json").is_file()]
     started = time.perf_counter()
@@ -202,7 +225,7 @@ def generate(
         ProcessPoolExecutor(workers) as pool,
         tqdm(total=count, initial=count - len(todo), desc="render", unit="img", disable=not progress) as bar,
     ):
-        jobs = pool.map(_render_one, [(str(out), plan, width, height, spp, focal_px) for plan in todo])
+        jobs = pool.map(_render_one, [(str(out), plan, width, height, spp, focal_px, backdrop) for plan in todo])
         for n, _seconds in enumerate(jobs, 1):
             bar.update(1)
             if n % 25 == 0 or n == len(todo):
@@ -227,13 +250,17 @@ def generate(
         "height": height,
         "spp": spp,
         "focal_px": focal_px,
+        "backdrop": backdrop,
         "base_seed": base_seed,
     }
-    (out / "generate_summary.json").write_text(json.dumps(summary, indent=1))
+    if todo or not (out / "generate_summary.json").is_file():  # a rerun with nothing left keeps the first run's record
+        (out / "generate_summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 
 def main(argv: list[str] | None = None) -> int:
+    from labpour.render import BACKDROP_REFLECTANCE
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("var/vision/level"))
     parser.add_argument("--count", type=int, default=1200, help="total samples wanted (resumes up to this)")
@@ -255,6 +282,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="LOW,HIGH[;LOW,HIGH...] in the container's frame, taken in turn, for a camera that sees known sides "
         "(default: any side)",
+    )
+    parser.add_argument(
+        "--backdrop",
+        default=None,
+        choices=sorted(BACKDROP_REFLECTANCE),
+        help="an even mat and panel around the container, as at the cell's level camera (default: the seed's clutter)",
     )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -282,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
                 progress=not args.no_progress,
                 names=names,
                 views=views,
+                backdrop=args.backdrop,
             )
         )
     )

@@ -51,8 +51,9 @@ def build_strips(folder: Path, split: str, cache: Path, copies: int, seed: int) 
     from labpour.core.containers import get_container
 
     stems = data.complete_stems(folder, split)
+    rendered_with = data.folder_settings(folder)  # a folder rendered again another way must not reuse the strips
     key = hashlib.sha1(
-        json.dumps([STRIP_VERSION, folder.name, split, copies, seed, [s.name for s in stems]]).encode()
+        json.dumps([STRIP_VERSION, folder.name, split, copies, seed, rendered_with, [s.name for s in stems]]).encode()
     ).hexdigest()[:12]
     path = cache / f"strips-{folder.name}-{split}-{key}.npz"  # two folders of as many samples must not share one
     if path.is_file():
@@ -312,7 +313,7 @@ def train_member(
     checkpoint_path = folder / "checkpoint.pt"
     if checkpoint_path.is_file():
         state = torch.load(checkpoint_path, weights_only=False)
-        trained_as = model_options(argparse.Namespace(**{"no_liquid_probability": False, "column_stem": False} | state["args"]))
+        trained_as = LevelOptions(**state["options"]) if "options" in state else None
         if trained_as != model.options:
             raise SystemExit(f"{checkpoint_path} was trained as {trained_as}, not {model.options}: use another --out")
         model.load_state_dict(state["model"])
@@ -344,6 +345,7 @@ def train_member(
                 "generator": generator.get_state(),
                 "history": history,
                 "epoch": epoch + 1,
+                "options": model.options.to_dict(),
                 "args": vars(args),
             },
             checkpoint_path,
