@@ -1,12 +1,14 @@
 """The camera as an instrument: the twin's camera, the vision service, and how close the volume comes.
 
 For the media bottle (Gibco_500mL) and a flask (Cell_Flask_160mL), ten fills from 5 % to 95 % of the
-container's capacity: ``POST /reset {"liquid_ml": {...}}`` on the gateway, ``GET /camera`` (the cell's
-fixed camera), then ``POST /estimate-volume`` on the vision service with the image, the intrinsics and
-the camera pose from the reply's headers (method geometry). Side by side, the same images without the
-pose (the paper's SDE + LVE with the vessel volume). Both services run on loopback ports, as deployed.
+container's capacity, in the scenes of ``--seeds`` gateway seeds (each draws its own light, table, glass and
+liquid colour, so one seed's ten views are not the whole story): ``POST /reset {"liquid_ml": {...}}`` on the
+gateway, ``GET /camera`` (the cell's fixed camera), then ``POST /estimate-volume`` on the vision service
+with the image, the intrinsics and the camera pose from the reply's headers (method geometry). Side by
+side, the same images without the pose (the paper's SDE + LVE with the vessel volume). Both services run
+on loopback ports, as deployed.
 
-``python -m bench.vision.bench_level_twin [--levels 10]`` prints a table and writes
+``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 3]`` prints a table and writes
 ``bench/results/vision_level_twin.{md,json}`` (date, commit, machine).
 """
 
@@ -67,9 +69,42 @@ def summary(rows: list[dict[str, Any]], key: str) -> dict[str, Any]:
     }
 
 
+def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: int) -> list[dict[str, Any]]:
+    rows = []
+    for name, vessel in OBJECTS.items():
+        capacity = get_container(vessel).capacity_ml
+        for k in range(levels):
+            fraction = 0.05 + 0.9 * k / max(levels - 1, 1)
+            volume = round(fraction * capacity, 1)
+            reset = gw.post("/reset", json={"liquid_ml": {name: volume}})
+            reset.raise_for_status()
+            shot = gw.get("/camera", params={"target": name})
+            shot.raise_for_status()
+            headers = {k.lower(): v for k, v in shot.headers.items()}
+            row = {
+                "seed": seed,
+                "object": name,
+                "vessel": vessel,
+                "true_ml": volume,
+                "fraction": fraction,
+                "geometry": estimate(vi, shot.content, headers, vessel, True),
+                "sde_lve": estimate(vi, shot.content, headers, vessel, False),
+            }
+            rows.append(row)
+            g = row["geometry"]
+            print(
+                f"seed {seed} {vessel:18s} true {volume:7.1f}  geometry {g.get('volume_ml', float('nan')):7.1f} "
+                f"[{g.get('low_ml', float('nan')):6.1f}, {g.get('high_ml', float('nan')):6.1f}] "
+                f"{g['ms']:5.0f} ms   sde_lve {row['sde_lve'].get('volume_ml', float('nan')):7.1f}",
+                flush=True,
+            )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--levels", type=int, default=10)
+    parser.add_argument("--seeds", type=int, default=3, help="gateway seeds 0, 1, ...: scenes the views are rendered in")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
 
@@ -79,46 +114,25 @@ def main(argv: list[str] | None = None) -> int:
     from labpour.vision.settings import VisionSettings
 
     rows: list[dict[str, Any]] = []
-    with tempfile.TemporaryDirectory() as state:
-        gateway = gateway_app(
-            GatewaySettings(state_dir=Path(state) / "gw", speed_factor="max", serve_ur_sockets=False, log_level="WARNING")
-        )
-        vision = vision_app(VisionSettings(state_dir=Path(state) / "vision", log_level="WARNING"))
-        with (
-            serve_app(gateway) as gateway_url,
-            serve_app(vision) as vision_url,
-            httpx.Client(base_url=gateway_url, timeout=120) as gw,
-            httpx.Client(base_url=vision_url, timeout=120) as vi,
-        ):
-            for name, vessel in OBJECTS.items():
-                capacity = get_container(vessel).capacity_ml
-                for k in range(args.levels):
-                    fraction = 0.05 + 0.9 * k / max(args.levels - 1, 1)
-                    volume = round(fraction * capacity, 1)
-                    reset = gw.post("/reset", json={"liquid_ml": {name: volume}})
-                    reset.raise_for_status()
-                    shot = gw.get("/camera", params={"target": name})
-                    shot.raise_for_status()
-                    headers = {k.lower(): v for k, v in shot.headers.items()}
-                    row = {
-                        "object": name,
-                        "vessel": vessel,
-                        "true_ml": volume,
-                        "fraction": fraction,
-                        "geometry": estimate(vi, shot.content, headers, vessel, True),
-                        "sde_lve": estimate(vi, shot.content, headers, vessel, False),
-                    }
-                    rows.append(row)
-                    g = row["geometry"]
-                    print(
-                        f"{vessel:18s} true {volume:7.1f}  geometry {g.get('volume_ml', float('nan')):7.1f} "
-                        f"[{g.get('low_ml', float('nan')):6.1f}, {g.get('high_ml', float('nan')):6.1f}] "
-                        f"{g['ms']:5.0f} ms   sde_lve {row['sde_lve'].get('volume_ml', float('nan')):7.1f}",
-                        flush=True,
-                    )
+    for seed in range(args.seeds):
+        with tempfile.TemporaryDirectory() as state:
+            gateway = gateway_app(
+                GatewaySettings(
+                    state_dir=Path(state) / "gw", speed_factor="max", serve_ur_sockets=False, log_level="WARNING", seed=seed
+                )
+            )
+            vision = vision_app(VisionSettings(state_dir=Path(state) / "vision", log_level="WARNING"))
+            with (
+                serve_app(gateway) as gateway_url,
+                serve_app(vision) as vision_url,
+                httpx.Client(base_url=gateway_url, timeout=120) as gw,
+                httpx.Client(base_url=vision_url, timeout=120) as vi,
+            ):
+                rows += views_of_one_scene(gw, vi, seed, args.levels)
     result = {
         **provenance(ROOT),
         "levels": args.levels,
+        "seeds": args.seeds,
         "rows": rows,
         "summary": {
             vessel: {m: summary([r for r in rows if r["vessel"] == vessel], m) for m in ("geometry", "sde_lve")}
@@ -126,12 +140,17 @@ def main(argv: list[str] | None = None) -> int:
         },
     }
     result["summary"]["all"] = {m: summary(rows, m) for m in ("geometry", "sde_lve")}
+    result["geometry_by_seed"] = {
+        vessel: [summary([r for r in rows if (r["vessel"], r["seed"]) == (vessel, s)], "geometry") for s in range(args.seeds)]
+        for vessel in OBJECTS.values()
+    }
     lines = [
         "# The twin's camera through the vision service",
         "",
         f"{result['date']} · commit {result['commit']} · {result['machine']}",
         "",
-        f"{args.levels} fills from 5 % to 95 % of capacity per container (`python -m bench.vision.bench_level_twin`).",
+        f"{args.levels} fills from 5 % to 95 % of capacity per container in each of {args.seeds} gateway seeds' scenes "
+        f"(`python -m bench.vision.bench_level_twin --levels {args.levels} --seeds {args.seeds}`).",
         "",
         "| container | method | answered | MAPE % | worst error mL | 90 % interval coverage | p50 ms over HTTP |",
         "|---|---|---|---|---|---|---|",
@@ -143,6 +162,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {vessel} | {method} | {s['answered']}/{s['n']} | {fmt(s['mape_pct'], '{:.2f}')} | "
                 f"{fmt(s['worst_error_ml'], '{:.1f}')} | {fmt(s['coverage_90'], '{:.2f}')} | {s['p50_ms']:.0f} |"
             )
+    lines += ["", "The geometry method scene by scene (MAPE % / worst error mL):", ""]
+    lines += ["| container | " + " | ".join(f"seed {seed}" for seed in range(args.seeds)) + " |"]
+    lines += ["|---|" + "---|" * args.seeds]
+    for vessel, per_seed in result["geometry_by_seed"].items():
+        cells = [f"{s['mape_pct']:.2f} / {s['worst_error_ml']:.1f}" if s["mape_pct"] is not None else "–" for s in per_seed]
+        lines.append(f"| {vessel} | " + " | ".join(cells) + " |")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "vision_level_twin.md").write_text("\n".join(lines) + "\n")
     (args.out / "vision_level_twin.json").write_text(json.dumps(result, indent=1))
