@@ -26,11 +26,11 @@ import httpx
 import numpy as np
 
 from bench.gateway.common import state_dir
-from labpour.core.provenance import commit, date, machine_facts
+from bench.results import write_json
+from labpour.core.provenance import commit, date, machine, machine_facts
 from tests.gateway.live import LiveGateway, live_gateway, wait_idle
 
 ROOT = Path(__file__).resolve().parents[2]
-RESULTS = ROOT / "bench" / "results" / "gateway_ur_clients.json"
 MOVES = 20
 SERVO_S = 5.0
 SERVO_DT = 0.002
@@ -170,6 +170,7 @@ def main() -> None:
     import rtde_control
     import rtde_receive
 
+    started_on = machine()
     with live_gateway(state_dir(), "1", standard_ports=True) as gw:
         receive = rtde_receive.RTDEReceiveInterface(gw.ur_host)
         try:
@@ -207,8 +208,7 @@ def main() -> None:
         },
     }
     print(json.dumps(result, indent=2))
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    write_json("gateway_ur_clients", result, started_on=started_on)
 
 
 if __name__ == "__main__":

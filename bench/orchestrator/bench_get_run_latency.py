@@ -28,7 +28,8 @@ from pathlib import Path
 
 import httpx
 
-from bench.orchestrator.common import source_name, write_results
+from bench.orchestrator.common import source_name
+from bench.results import write_markdown
 from labpour.core.provenance import machine
 from labpour.core.testing import free_port
 
@@ -240,7 +241,9 @@ def main() -> None:
     text = "\n".join(lines)
     print(text)
     command = "python -m bench.orchestrator.bench_get_run_latency " + " ".join(sys.argv[1:])
-    path = write_results(args.label, "GET /runs/{id} against the kit's /health", command.strip(), lines, started_on)
+    path = write_markdown(
+        args.label, "GET /runs/{id} against the kit's /health", lines, started_on=started_on, command=command.strip()
+    )
     print(f"written to {path.relative_to(ROOT)}")
 
 

@@ -37,8 +37,8 @@ import statistics
 import time
 from typing import Any
 
-from bench.orchestrator.common import OUT, Lims, append, load, start, write_json, write_results
-from bench.results import arguments
+from bench.orchestrator.common import OUT, Lims, append, load, start
+from bench.results import arguments, write_json, write_markdown
 from labpour.core.provenance import machine
 from labpour.core.stack import REPO_ROOT
 from labpour.orchestrator.report import doses
@@ -278,8 +278,8 @@ def main() -> None:
         figures["ratio"] = {f"{t:g}": r for t, r in ratios.items()}
     print("\n".join(lines))
     title = "Pour error in the twin (workflow B through the orchestrator: camera and inventory → planner → pour)"
-    path = write_results(f"orchestrator-{args.label}", title, None, lines, started_on)
-    write_json(f"orchestrator-{args.label}", figures, started_on)
+    path = write_markdown(f"orchestrator-{args.label}", title, lines, started_on=started_on)
+    write_json(f"orchestrator-{args.label}", figures, started_on=started_on)
     print(f"written to {path.relative_to(REPO_ROOT)} and .json")
 
 

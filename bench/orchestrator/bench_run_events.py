@@ -24,7 +24,8 @@ from pathlib import Path
 
 import httpx
 
-from bench.orchestrator.common import OUT, TERMINAL, Lims, cpu_seconds, source_name, write_results
+from bench.orchestrator.common import OUT, TERMINAL, Lims, cpu_seconds, source_name
+from bench.results import write_markdown
 from labpour.core.provenance import machine
 from labpour.core.stack import REPO_ROOT
 from labpour.orchestrator.demo import demo_stack
@@ -134,7 +135,9 @@ def main() -> None:
     text = "\n".join(lines)
     print(text)
     command = "python -m bench.orchestrator.bench_run_events " + " ".join(sys.argv[1:])
-    path = write_results(args.label, "SSE subscribers on one running workflow", command.strip(), lines, started_on)
+    path = write_markdown(
+        args.label, "SSE subscribers on one running workflow", lines, started_on=started_on, command=command.strip()
+    )
     print(f"written to {path.relative_to(REPO_ROOT)}")
 
 

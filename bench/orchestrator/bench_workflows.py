@@ -17,8 +17,8 @@ import statistics
 import time
 from typing import Any
 
-from bench.orchestrator.common import OUT, Lims, append, load, start, write_json, write_results
-from bench.results import arguments
+from bench.orchestrator.common import OUT, Lims, append, load, start
+from bench.results import arguments, write_json, write_markdown
 from labpour.core.provenance import machine
 from labpour.core.stack import REPO_ROOT
 from labpour.orchestrator.report import PAPER_WORKFLOW_S
@@ -116,8 +116,8 @@ def main() -> None:
     if failures:
         lines += ["", "Not completed:", *failures]
     print("\n".join(lines))
-    path = write_results("orchestrator-workflows", "Workflows on the twin (max mode)", None, lines, started_on)
-    write_json("orchestrator-workflows", figures, started_on)
+    path = write_markdown("orchestrator-workflows", "Workflows on the twin (max mode)", lines, started_on=started_on)
+    write_json("orchestrator-workflows", figures, started_on=started_on)
     print(f"written to {path.relative_to(REPO_ROOT)} and .json")
 
 

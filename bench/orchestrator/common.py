@@ -1,4 +1,5 @@
-"""Shared by the orchestrator benchmarks: a stack on free ports, the cell reset, results files."""
+"""Shared by the orchestrator benchmarks: a stack on free ports, the cell reset, resumable rows (the results
+files are ``bench.results``'s)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,6 @@ from typing import Any
 
 import httpx
 
-from bench.results import invocation
-from labpour.core.provenance import provenance
 from labpour.core.stack import REPO_ROOT, Stack
 from labpour.orchestrator.demo import demo_stack
 
@@ -72,38 +71,6 @@ def append(path: Path, row: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a") as f:
         f.write(json.dumps(row) + "\n")
-
-
-RESULTS = REPO_ROOT / "bench" / "results"
-
-
-def write_results(name: str, title: str, command: str | None, lines: list[str], started_on: str) -> Path:
-    """Write bench/results/<name>.md: what ran, when, on which commit and machine, then ``lines``.
-    ``command`` None: the command line this process was started with."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{name}.md"
-    origin = provenance(REPO_ROOT)
-    head = [
-        f"# {title}",
-        "",
-        f"- date: {origin['date']}",
-        f"- commit: {origin['commit']}",
-        f"- machine at the start: {started_on}",
-        f"- machine at the end: {origin['machine']}",
-        f"- command: `{command or invocation()}`",
-        "",
-    ]
-    path.write_text("\n".join(head + lines) + "\n")
-    return path
-
-
-def write_json(name: str, figures: dict[str, Any], started_on: str) -> Path:
-    """Write bench/results/<name>.json: the figures beside the same provenance as ``write_results``."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{name}.json"
-    origin = {**provenance(REPO_ROOT), "machine_at_start": started_on, "command": invocation()}
-    path.write_text(json.dumps({**origin, **figures}, indent=1) + "\n")
-    return path
 
 
 def cpu_seconds(pid: int) -> float:

@@ -16,7 +16,6 @@ commit and machine.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import random
 import statistics
@@ -30,12 +29,12 @@ from typing import Any
 import httpx
 
 import labpour.planner
-from labpour.core.provenance import commit, date, machine_facts
+from bench.results import write_json, write_markdown
+from labpour.core.provenance import commit, date, machine, machine_facts
 from labpour.core.stack import REPO_ROOT
 from labpour.core.testing import free_port
 from labpour.planner.pool import shipped_pool_dir
 
-RESULTS = REPO_ROOT / "bench" / "results"
 READY_TIMEOUT_S = 120.0
 WARM_UP = 5  # requests per pair and method before timing (first use of a pair's caches)
 BUILD_SNIPPET = """
@@ -168,15 +167,11 @@ def latencies(url: str, n: int, seed: int, pid: int) -> list[dict[str, Any]]:
     return rows
 
 
-def markdown(result: dict[str, Any]) -> str:
-    m, s = result["machine"], result["startup"]
+def markdown(result: dict[str, Any]) -> tuple[str, list[str]]:
+    """The Markdown result's title and lines (below the date, commit and machine ``bench.results`` writes)."""
+    s = result["startup"]
+    title = f"Plan latency over HTTP and planner start-up{' (' + result['label'] + ')' if result['label'] else ''}"
     lines = [
-        f"# Plan latency over HTTP and planner start-up{' (' + result['label'] + ')' if result['label'] else ''}",
-        "",
-        f"- date: {result['date']}",
-        f"- commit: {result['commit']}",
-        f"- machine: {m['host']}, {m['cpu']}, {m['cores']} cores, Python {m['python']}; load average "
-        f"{m['load_average']} at the start, {result['load_average_end']} at the end",
         *([f"- note: {result['note']}"] if result["note"] else []),
         f"- planner code: `{result['planner_source']}`",
         f"- pool: {result['pool_hash']}; {result['n']} random requests per pair (targets 5-50 % of the start), "
@@ -200,7 +195,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"(after {s['import_s_median']:.2f} s of imports)",
         "",
     ]
-    return "\n".join(lines)
+    return title, lines
 
 
 def _cpu(value: float | None) -> str:
@@ -217,6 +212,7 @@ def main() -> None:
     ap.add_argument("--note", default="", help="what the run measured, in the results (e.g. which planner code)")
     args = ap.parse_args()
     pool = (args.pool or shipped_pool_dir()).resolve()
+    started_on = machine()
     result: dict[str, Any] = {
         "label": args.label,
         "date": date(),
@@ -247,13 +243,12 @@ def main() -> None:
         "import_s_median": statistics.median(i for i, _ in builds),
     }
     result["load_average_end"] = machine_facts()["load_average"]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    stem = RESULTS / f"planner_plan_latency{'_' + args.label if args.label else ''}"
-    stem.with_suffix(".json").write_text(json.dumps(result, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
-    text = markdown(result)
-    stem.with_suffix(".md").write_text(text, encoding="utf-8")
-    print(text)
-    print(f"written: {stem}.json, {stem}.md")
+    name = f"planner_plan_latency{'_' + args.label if args.label else ''}"
+    title, lines = markdown(result)
+    print("\n".join(lines))
+    path = write_markdown(name, title, lines, started_on=started_on)
+    write_json(name, result, started_on=started_on)
+    print(f"written: {path.with_suffix('.json')}, {path}")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ the reason printed.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -29,9 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from bench.results import RESULTS, ROOT, ResultLog
+from bench.results import ResultLog
 from labpour.core.containers import get_container
-from labpour.core.provenance import provenance
 from labpour.render.camera import CameraPose, Intrinsics
 from labpour.vision.generate import vessel_volume_ml
 from labpour.vision.inference import MODELS_DIR, VolumeEstimator, to_training_view
@@ -202,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         mean = float(np.mean(list(iou.values())))
         log.print(f"| {name} | {iou['vessel']:.3f} | {iou['liquid']:.3f} | {iou['opening']:.3f} | {mean:.3f} |")
     log.write()
-    (RESULTS / "vision_accuracy.json").write_text(json.dumps({**provenance(ROOT), **results}, indent=1) + "\n")
+    log.write_json(results)
     return 0
 
 

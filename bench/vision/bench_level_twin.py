@@ -13,7 +13,6 @@ pose (the paper's SDE + LVE with the vessel volume). Both services run on loopba
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import tempfile
 import time
@@ -22,12 +21,11 @@ from typing import Any
 
 import httpx
 
+from bench.results import RESULTS, write_json, write_markdown
 from labpour.core.containers import get_container
-from labpour.core.provenance import provenance
+from labpour.core.provenance import machine
 from labpour.core.testing import serve_app
 
-ROOT = Path(__file__).resolve().parents[2]
-RESULTS = ROOT / "bench" / "results"
 OBJECTS = {"media_bottle": "Gibco_500mL", "flask_2": "Cell_Flask_160mL"}
 
 
@@ -72,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--levels", type=int, default=10)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    started_on = machine()
 
     from labpour.gateway.app import create_app as gateway_app
     from labpour.gateway.settings import GatewaySettings
@@ -116,8 +115,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"{g['ms']:5.0f} ms   sde_lve {row['sde_lve'].get('volume_ml', float('nan')):7.1f}",
                         flush=True,
                     )
-    result = {
-        **provenance(ROOT),
+    result: dict[str, Any] = {
         "levels": args.levels,
         "rows": rows,
         "summary": {
@@ -126,11 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         },
     }
     result["summary"]["all"] = {m: summary(rows, m) for m in ("geometry", "sde_lve")}
+    title = "The twin's camera through the vision service"
     lines = [
-        "# The twin's camera through the vision service",
-        "",
-        f"{result['date']} · commit {result['commit']} · {result['machine']}",
-        "",
         f"{args.levels} fills from 5 % to 95 % of capacity per container (`python -m bench.vision.bench_level_twin`).",
         "",
         "| container | method | answered | MAPE % | worst error mL | 90 % interval coverage | p50 ms over HTTP |",
@@ -143,9 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {vessel} | {method} | {s['answered']}/{s['n']} | {fmt(s['mape_pct'], '{:.2f}')} | "
                 f"{fmt(s['worst_error_ml'], '{:.1f}')} | {fmt(s['coverage_90'], '{:.2f}')} | {s['p50_ms']:.0f} |"
             )
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "vision_level_twin.md").write_text("\n".join(lines) + "\n")
-    (args.out / "vision_level_twin.json").write_text(json.dumps(result, indent=1))
+    write_markdown("vision_level_twin", title, lines, started_on=started_on, out=args.out)
+    write_json("vision_level_twin", result, started_on=started_on, out=args.out)
     print("\n".join(lines))
     return 0
 
