@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from .browser import SCREENSHOTS, chromium_fixture, machine_note  # noqa: F401  (the fixture `chromium`)
+from .browser import SCREENSHOTS, chromium_fixture, first_paint_of_run, machine_note  # noqa: F401  (the fixture `chromium`)
 from .conftest import TERMINAL, Cell, kill, start_stopped
 from .test_workflows import assert_each_action_once
 
@@ -220,28 +220,6 @@ def answer_until(page: Any, wanted: str, tries: int = 3) -> None:
         page.click("#answer-resume")
         page.wait_for_selector("#answer", state="hidden", timeout=POLL_MS)
     raise AssertionError(f"the run did not wait with {wanted}")
-
-
-def first_paint_of_run(page: Any, url: str, baseline_url: str, loads: int = 5) -> list[dict[str, float]]:
-    """Reload the page on a finished run: ms from navigation start to the first contentful paint and to the
-    frame after the run's timeline was drawn (the console's own ``performance.mark``); beside each, the first
-    contentful paint of the orchestrator's ``/health`` (a few bytes of JSON) as the machine's baseline."""
-    timings = []
-    for _ in range(loads):
-        page.goto("about:blank")
-        page.goto(baseline_url)
-        page.wait_for_function("performance.getEntriesByName('first-contentful-paint').length > 0")
-        baseline = page.evaluate("performance.getEntriesByName('first-contentful-paint')[0].startTime")
-        page.goto("about:blank")
-        page.goto(url)
-        page.wait_for_function("performance.getEntriesByName('console:run-painted').length > 0")
-        timing = page.evaluate("""() => ({
-            fcp: (performance.getEntriesByName('first-contentful-paint')[0] || {}).startTime ?? null,
-            run_rendered: performance.getEntriesByName('console:run-rendered')[0].startTime,
-            run_painted: performance.getEntriesByName('console:run-painted')[0].startTime,
-            dom_content_loaded: performance.getEntriesByType('navigation')[0].domContentLoadedEventEnd})""")
-        timings.append({**timing, "baseline_health_fcp": baseline})
-    return timings
 
 
 def report_timing(run_id: str, steps: int, timings: list[dict[str, float]]) -> None:
