@@ -4,6 +4,7 @@
 The exit point is fixed to the flange at the start of the pour (the container is rigid in the
 gripper); at every 2 ms controller step its position is recomputed from the simulated joint angles
 and compared with where it started.
+Written, with date, commit and machine, to bench/results/gateway_exit_drift.md.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from bench.gateway.common import arm_at, job, prepared_twin
+from bench.results import ResultLog
 from labpour.gateway.reference_pour import reference_plan
 
 
@@ -43,13 +45,15 @@ def drift(wrist_only: bool, stop_deg: float) -> tuple[float, int]:
 
 
 def main() -> None:
-    print("| pour (media bottle, 2°/s, hold 1 s) | stop angle | max exit-point drift | controller steps |")
-    print("|---|---|---|---|")
+    log = ResultLog("gateway_exit_drift", "Gateway: exit-point drift on the simulated flange during a pour (goal ≤ 0.5 mm)")
+    log.print("| pour (media bottle, 2°/s, hold 1 s) | stop angle | max exit-point drift | controller steps |")
+    log.print("|---|---|---|---|")
     for stop in (6.0, 20.0):
         cor, n1 = drift(False, stop)
         wrist, n2 = drift(True, stop)
-        print(f"| centre of rotation at the exit point | {stop:.0f}° | {cor * 1000:.4f} mm | {n1} |")
-        print(f"| wrist-only rotation | {stop:.0f}° | {wrist * 1000:.1f} mm | {n2} |")
+        log.print(f"| centre of rotation at the exit point | {stop:.0f}° | {cor * 1000:.4f} mm | {n1} |")
+        log.print(f"| wrist-only rotation | {stop:.0f}° | {wrist * 1000:.1f} mm | {n2} |")
+    log.write()
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@
 (c) a URScript program that computes every 2 ms set point itself (pose_trans, get_inverse_kin) and
     streams it with servoj: the interpreter's worst case.
 Prints simulated seconds, wall seconds and their ratio.
+Written, with date, commit and machine, to bench/results/gateway_realtime_factor.md.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import time
 from collections.abc import Callable
 
 from bench.gateway.common import arm_at, job, prepared_twin
+from bench.results import ResultLog
 from labpour.gateway.backends.twin import TwinBackend
 from labpour.gateway.reference_pour import reference_plan
 from labpour.gateway.urscript import Interpreter, compile_script
@@ -59,6 +61,7 @@ def planner_style_script(path: list[list[float]], times: list[float]) -> str:
 
 
 def main() -> None:
+    log = ResultLog("gateway_realtime_factor", "Gateway: real-time factor of 60 s programs in max mode (goal ≥ 50×)")
     twin, planner = prepared_twin(speed_factor=None)
     robot = twin.robot
     bottle, flask = twin.cell.objects["media_bottle"], twin.cell.objects["flask_1"]
@@ -85,17 +88,18 @@ def main() -> None:
     timed(twin, lambda: twin.run_steps(planner.place_steps(bottle, "decapper", arm_at(twin))), "place")
     sim_c, wall_c = timed(twin, lambda: Interpreter(robot).run(program_c), "servoj loop")
     load = os.getloadavg()[0]
-    print(f"load average {load:.1f} on {os.cpu_count()} CPUs (other work shares them: wall figures vary)")
-    print("| 60 s program (max mode) | simulated s | wall s | real-time factor (wall) | CPU s | per CPU second |")
-    print("|---|---|---|---|---|---|")
+    log.print(f"load average {load:.1f} on {os.cpu_count()} CPUs (other work shares them: wall figures vary)")
+    log.print("| 60 s program (max mode) | simulated s | wall s | real-time factor (wall) | CPU s | per CPU second |")
+    log.print("|---|---|---|---|---|---|")
     rows = (
         ("planner-style URScript (timed movel per 0.1 s waypoint), pour model on", sim_a, wall_a, "planner-style URScript"),
         ("pour job (kind: pour), pour model on", sim_b, wall_b, "pour job"),
         ("URScript computing every 2 ms set point (IK in script) + servoj", sim_c, wall_c, "servoj loop"),
     )
     for label, sim, wall, key in rows:
-        print(f"| {label} | {sim:.1f} | {wall:.2f} | {sim / wall:.1f}x | {CPU[key]:.2f} | {sim / CPU[key]:.1f}x |")
+        log.print(f"| {label} | {sim:.1f} | {wall:.2f} | {sim / wall:.1f}x | {CPU[key]:.2f} | {sim / CPU[key]:.1f}x |")
     twin.close()
+    log.write()
 
 
 if __name__ == "__main__":

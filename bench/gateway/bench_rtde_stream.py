@@ -1,5 +1,7 @@
 """RTDE stream from the gateway process at 500 Hz: achieved rate and jitter of packet arrival and of
-the controller timestamps in the packets, over 10 s, with a raw RTDE protocol-2 client."""
+the controller timestamps in the packets, over 10 s, with a raw RTDE protocol-2 client.
+Written, with date, commit and machine, to bench/results/gateway_rtde_stream.md.
+"""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import httpx
 import numpy as np
 
 from bench.gateway.common import state_dir
+from bench.results import ResultLog
 from labpour.gateway import rtde
 from labpour.gateway.ur_protocol import RTDEMessage
 
@@ -25,6 +28,7 @@ def _free(host: str) -> int:
 
 
 def main() -> None:
+    log = ResultLog("gateway_rtde_stream", "Gateway: RTDE stream at 500 Hz from the gateway process, raw client, 10 s")
     host = "127.0.77.1"
     http_port = _free("127.0.0.1")
     rtde_port = _free(host)
@@ -66,13 +70,14 @@ def main() -> None:
                     arrivals.append(time.perf_counter())
                     stamps.append(struct.unpack_from(">d", body, 1)[0])
         a = np.diff(arrivals) * 1000
-        print(f"packets: {len(arrivals)} in 10 s = {len(arrivals) / (arrivals[-1] - arrivals[0]):.1f} Hz (requested 500 Hz)")
-        print(
+        log.print(f"packets: {len(arrivals)} in 10 s = {len(arrivals) / (arrivals[-1] - arrivals[0]):.1f} Hz (requested 500 Hz)")
+        log.print(
             f"arrival interval: mean {a.mean():.3f} ms, std {a.std():.3f} ms, p99 {np.percentile(a, 99):.3f} ms, "
             f"max {a.max():.3f} ms"
         )
         st = np.diff(stamps) * 1000
-        print(f"controller timestamp step: mean {st.mean():.3f} ms, std {st.std():.3f} ms")
+        log.print(f"controller timestamp step: mean {st.mean():.3f} ms, std {st.std():.3f} ms")
+        log.write()
     finally:
         proc.terminate()
         proc.wait(15)
