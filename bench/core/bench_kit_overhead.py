@@ -1,7 +1,8 @@
 """Latency the service kit adds to a request, against a bare FastAPI app, over real HTTP.
 
 Both apps serve the same JSON route with uvicorn on loopback; the kit's app also does request ids,
-metrics, the body limit, auth and (for the POST) the Idempotency-Key store.
+metrics, the body limit, auth and (for the POST) the Idempotency-Key store. Written, with date, commit and machine,
+to bench/results/core_kit_overhead.md.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import httpx
 from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
+from bench.results import ResultLog
 from labpour.core.app import create_app
 from labpour.core.settings import ServiceSettings
 from labpour.core.testing import serve_app
@@ -56,6 +58,7 @@ def pct(samples: list[float], q: float) -> float:
 
 
 def main() -> None:
+    log = ResultLog("core_kit_overhead", "Service kit: latency it adds to a request against a bare FastAPI app")
     bare = FastAPI()
     routes(bare)
     router = APIRouter()
@@ -71,10 +74,11 @@ def main() -> None:
             base = measure(bare_url, method, path)
             ours = measure(kit_url, method, path, idem)
             rows.append((label, pct(base, 50), pct(ours, 50), pct(base, 99), pct(ours, 99)))
-    print(f"{REQUESTS} sequential requests each over loopback HTTP (ms)")
-    print(f"{'request':32} {'bare p50':>9} {'kit p50':>9} {'ratio':>6} {'bare p99':>9} {'kit p99':>9}")
+    log.print(f"{REQUESTS} sequential requests each over loopback HTTP (ms)")
+    log.print(f"{'request':32} {'bare p50':>9} {'kit p50':>9} {'ratio':>6} {'bare p99':>9} {'kit p99':>9}")
     for label, b50, k50, b99, k99 in rows:
-        print(f"{label:32} {b50:9.2f} {k50:9.2f} {k50 / b50:6.2f} {b99:9.2f} {k99:9.2f}")
+        log.print(f"{label:32} {b50:9.2f} {k50:9.2f} {k50 / b50:6.2f} {b99:9.2f} {k99:9.2f}")
+    log.write()
 
 
 if __name__ == "__main__":
