@@ -18,7 +18,9 @@ from labpour.core.contracts.planner import UR_CONTROLLER_RATE_HZ
 from labpour.gateway.kinematics import pose_to_se3, se3_to_pose
 
 CONTROL_PERIOD_S = 1.0 / UR_CONTROLLER_RATE_HZ
-SET_POINT_EVERY = 10  # Cartesian paths: inverse kinematics every 10 controller steps (50 Hz)
+# Inverse kinematics every 10 controller steps (50 Hz set points): Cartesian paths interpolate joint-linearly
+# between them, servo paths (``CellPlanner.servo_path``) let servoj interpolate.
+SET_POINT_EVERY = 10
 
 
 class TwinError(Exception):

@@ -22,7 +22,7 @@ from labpour.core.contracts.gateway import DeviceJob, EmptyJob, Job, PickPlaceJo
 from labpour.gateway import devices
 from labpour.gateway.cell import R_TOOL_CONTAINER, UP, Cell, CellError, CellObject, GraspPlan
 from labpour.gateway.kinematics import UR5eKinematics, pose_to_se3, se3_to_pose
-from labpour.gateway.motion import CONTROL_PERIOD_S, MotionError
+from labpour.gateway.motion import CONTROL_PERIOD_S, SET_POINT_EVERY, MotionError
 from labpour.gateway.primitives import (
     GRIPPER_CLOSED,
     GRIPPER_OPEN,
@@ -39,7 +39,6 @@ from labpour.gateway.primitives import (
 )
 from labpour.gateway.urscript import Call, ListLit, Node, Num, Program, ScriptError, Unary, compile_script, walk
 
-SET_POINT_EVERY = 10  # IK at 50 Hz set points (every 10 controller periods); servoj interpolates between them
 SERVO_JUMP_RAD = 0.2  # a set point further than this from the last one changed arm configuration
 OPEN_ENOUGH_MM = 45.0  # a gripper open this far needs no opening before a grasp
 EMPTY_TILT_SPEED_RAD_S = math.radians(30.0)
