@@ -194,17 +194,14 @@ def test_urscript_on_the_secondary_port_moves_the_twin_and_rtde_shows_the_motion
         program = f"def move():\n  movej({target}, a=1.4, v=1.05)\nend\n"
         with socket.create_connection((gateway.ur_host, gateway.ports["secondary"]), timeout=5) as s:
             s.sendall(program.encode())
-            seen_moving = False
-            deadline = time.monotonic() + 10
-            while time.monotonic() < deadline:
-                qd = receiver.getActualQd()
-                if max(abs(v) for v in qd) > 0.05:
-                    seen_moving = True
-                q = receiver.getActualQ()
-                if seen_moving and abs(q[0] - target[0]) < 1e-6:
-                    break
-                time.sleep(0.005)
-        assert seen_moving
+            seen_moving: list[bool] = []
+
+            def moved_to_target() -> bool:
+                if max(abs(v) for v in receiver.getActualQd()) > 0.05:
+                    seen_moving.append(True)
+                return bool(seen_moving) and abs(receiver.getActualQ()[0] - target[0]) < 1e-6
+
+            eventually(moved_to_target, 10, what="RTDE showing the arm move, then at the target", interval_s=0.005)
         assert abs(receiver.getActualQ()[0] - target[0]) < 1e-6
         assert abs(_wait_idle(gateway)["robot"]["joints"][0] - target[0]) < 1e-6
     finally:
