@@ -6,7 +6,6 @@ gateway's execution records (the twin's true volumes at each step, the simulated
 
 from __future__ import annotations
 
-import html
 import io
 import json
 from dataclasses import dataclass, field
@@ -17,12 +16,24 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+from jinja2 import Environment, PackageLoader, StrictUndefined, select_autoescape
 from matplotlib.patches import Rectangle
 
 MASK_COLOURS = {"vessel": (0, 120, 255), "liquid": (255, 60, 0), "content": (255, 60, 0), "opening": (0, 200, 80)}
 
 # The paper's mean execution times on the real UR5e (s), for comparison in the report.
 PAPER_WORKFLOW_S = {"analyze-growth": 78.3, "change-media": 461.4, "passage": 841.2}
+
+# The page is templates/report.html.j2, every value escaped by Jinja2 (the run's names and reasons are text).
+TEMPLATES = Environment(
+    loader=PackageLoader("labpour.orchestrator", "templates"),
+    autoescape=select_autoescape(default=True, default_for_string=True),
+    undefined=StrictUndefined,
+    keep_trailing_newline=True,
+)
+ESTIMATE_HEAD = ["estimate", "camera mL", "inventory before mL", "fused mL (± sd)", "twin mL", "camera error", "fused error"]
+DOSE_HEAD = ["added liquid", "target mL", "pours", "weighed mL", "received (twin) mL", "error mL", "spilled mL"]
+POUR_HEAD = ["pour", "aimed at mL", "planned mL", "weighed mL", "received (twin) mL", "error"]
 
 
 @dataclass
@@ -253,8 +264,8 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("*.png"):  # figures of an earlier report (other step numbers) would linger beside it
         stale.unlink()
-    sections: list[str] = []
-    summary_rows: list[str] = []
+    sections: list[dict[str, Any]] = []
+    summary_rows: list[list[str]] = []
     for record in records:
         run = record.run
         wf = run["workflow"]
@@ -327,76 +338,75 @@ def write_report(records: list[RunRecord], out: Path, speed: str) -> Path:
             )
         sim = run["simulated_robot_s"]
         summary_rows.append(
-            f"<tr><td>{html.escape(wf)}</td><td>{html.escape(run['status'])}</td><td>{record.wall_s:.1f}</td>"
-            f"<td>{sim:.1f}</td><td>{PAPER_WORKFLOW_S.get(wf, float('nan')):.1f}</td></tr>"
+            [wf, run["status"], f"{record.wall_s:.1f}", f"{sim:.1f}", f"{PAPER_WORKFLOW_S.get(wf, float('nan')):.1f}"]
         )
-        est_rows = "".join(
-            f"<tr><td>{html.escape(e['step'])}</td><td>{e['camera_ml']:.1f}</td><td>{_fmt(e['prior_ml'], '.1f')}</td>"
-            f"<td>{e['believed_ml']:.1f} ± {_fmt(e['believed_sd_ml'], '.1f')}</td><td>{_fmt(e['true_ml'], '.1f')}</td>"
-            f"<td>{_fmt(None if e['true_ml'] is None else e['camera_ml'] - e['true_ml'], '+.1f')}</td>"
-            f"<td>{_fmt(None if e['true_ml'] is None else e['believed_ml'] - e['true_ml'], '+.1f')}</td></tr>"
-            for e in estimates
-        )
-        pour_rows = "".join(
-            f"<tr><td>{html.escape(p['step'])}</td><td>{p['target_ml']:.1f}</td><td>{p['planned_ml']:.1f}</td>"
-            f"<td>{_fmt(p['weighed_ml'], '.2f')}</td><td>{p['received_ml']:.2f}</td>"
-            f"<td>{p['received_ml'] - p['target_ml']:+.1f}</td></tr>"
-            for p in pours
-        )
-        dose_rows = "".join(
-            f"<tr><td>{html.escape(d['module'])}</td><td>{_fmt(d['target_ml'], '.1f')}</td><td>{d['pours']}</td>"
-            f"<td>{_fmt(d['weighed_ml'], '.2f')}</td><td>{d['received_ml']:.2f}</td>"
-            f"<td>{_fmt(None if d['target_ml'] is None else d['received_ml'] - d['target_ml'], '+.2f')}</td>"
-            f"<td>{d['spilled_ml']:.1f}</td></tr>"
-            for d in dosed
-        )
-        body = [
-            f"<h2>{html.escape(wf)} <small>({html.escape(run['run_id'])}, flask {html.escape(run['flask'])})</small></h2>",
-            f"<p>Status <b>{html.escape(run['status'])}</b>; {len(run['steps'])} steps; simulated robot time "
-            f"at real speed {sim:.1f} s; wall time on the twin ({html.escape(speed)}) {record.wall_s:.1f} s.</p>",
+        tables = [
+            {
+                "head": ESTIMATE_HEAD,
+                "rows": [
+                    [
+                        e["step"],
+                        f"{e['camera_ml']:.1f}",
+                        _fmt(e["prior_ml"], ".1f"),
+                        f"{e['believed_ml']:.1f} ± {_fmt(e['believed_sd_ml'], '.1f')}",
+                        _fmt(e["true_ml"], ".1f"),
+                        _fmt(None if e["true_ml"] is None else e["camera_ml"] - e["true_ml"], "+.1f"),
+                        _fmt(None if e["true_ml"] is None else e["believed_ml"] - e["true_ml"], "+.1f"),
+                    ]
+                    for e in estimates
+                ],
+            },
+            {
+                "head": DOSE_HEAD,
+                "rows": [
+                    [
+                        d["module"],
+                        _fmt(d["target_ml"], ".1f"),
+                        str(d["pours"]),
+                        _fmt(d["weighed_ml"], ".2f"),
+                        f"{d['received_ml']:.2f}",
+                        _fmt(None if d["target_ml"] is None else d["received_ml"] - d["target_ml"], "+.2f"),
+                        f"{d['spilled_ml']:.1f}",
+                    ]
+                    for d in dosed
+                ],
+            },
+            {
+                "head": POUR_HEAD,
+                "rows": [
+                    [
+                        p["step"],
+                        f"{p['target_ml']:.1f}",
+                        f"{p['planned_ml']:.1f}",
+                        _fmt(p["weighed_ml"], ".2f"),
+                        f"{p['received_ml']:.2f}",
+                        f"{p['received_ml'] - p['target_ml']:+.1f}",
+                    ]
+                    for p in pours
+                ],
+            },
         ]
-        if run.get("reason"):
-            body.append(f"<p><b>Reason:</b> {html.escape(run['reason'])}</p>")
-        if analysis and record.true_confluence is not None:
-            body.append(
-                f"<p>The twin's true confluence of {html.escape(run['flask'])}: {100 * record.true_confluence:.1f} %.</p>"
-            )
-        if analysis:
-            body.append(
-                "<p>Cell analysis: <code>"
-                + html.escape(json.dumps({k: v for k, v in analysis.items() if not isinstance(v, dict | list)}))
-                + "</code></p>"
-            )
-        if est_rows:
-            body.append(
-                "<table><tr><th>estimate</th><th>camera mL</th><th>inventory before mL</th>"
-                "<th>fused mL (± sd)</th><th>twin mL</th><th>camera error</th><th>fused error</th></tr>"
-                f"{est_rows}</table>"
-            )
-        if dose_rows:
-            body.append(
-                "<table><tr><th>added liquid</th><th>target mL</th><th>pours</th><th>weighed mL</th>"
-                "<th>received (twin) mL</th><th>error mL</th><th>spilled mL</th></tr>"
-                f"{dose_rows}</table>"
-            )
-        if pour_rows:
-            body.append(
-                "<table><tr><th>pour</th><th>aimed at mL</th><th>planned mL</th><th>weighed mL</th>"
-                f"<th>received (twin) mL</th><th>error</th></tr>{pour_rows}</table>"
-            )
-        for name, caption in figures:
-            body.append(f"<figure><img src='{html.escape(name)}'><figcaption>{html.escape(caption)}</figcaption></figure>")
-        sections.append("\n".join(body))
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>LabPour demo report</title>
-<style>body{{font-family:sans-serif;max-width:1150px;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}
-td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}img{{max-width:100%}}figure{{margin:1em 0}}</style>
-</head><body><h1>LabPour demo on the twin</h1>
-<p>Workflows run through the orchestrator's public API on the robot gateway's twin (speed {html.escape(speed)}).
-Simulated robot time is the twin's time at real robot speeds; the paper's times are the real UR5e's.</p>
-<table><tr><th>workflow</th><th>status</th><th>wall s</th><th>simulated robot s</th><th>paper (real UR5e) s</th></tr>
-{"".join(summary_rows)}</table>
-{"".join(f"<section>{s}</section>" for s in sections)}
-</body></html>"""
+        sections.append(
+            {
+                "workflow": wf,
+                "run_id": run["run_id"],
+                "flask": run["flask"],
+                "status": run["status"],
+                "steps": len(run["steps"]),
+                "simulated_s": f"{sim:.1f}",
+                "wall_s": f"{record.wall_s:.1f}",
+                "reason": run.get("reason"),
+                "true_confluence": f"{100 * record.true_confluence:.1f}"
+                if analysis and record.true_confluence is not None
+                else None,
+                "analysis": json.dumps({k: v for k, v in analysis.items() if not isinstance(v, dict | list)})
+                if analysis
+                else None,
+                "tables": [t for t in tables if t["rows"]],
+                "figures": [{"name": name, "caption": caption} for name, caption in figures],
+            }
+        )
+    page = TEMPLATES.get_template("report.html.j2").render(speed=speed, summary=summary_rows, sections=sections)
     index = out / "index.html"
     index.write_text(page)
     return index
