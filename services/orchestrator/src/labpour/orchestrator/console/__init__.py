@@ -19,13 +19,15 @@ import re
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Response
 from fastapi.responses import FileResponse
 
 from labpour.core.app import problem_responses
 from labpour.core.clients import ServiceError
 from labpour.core.clients import gateway as gw
 from labpour.core.problems import ProblemError
+from labpour.orchestrator.api.deps import HandlersDep, StoreDep
+from labpour.orchestrator.api.routes import found_or_404
 from labpour.orchestrator.console.answers import OPERATOR_ANSWERS, answer_for
 from labpour.orchestrator.store import RunRow
 
@@ -75,8 +77,7 @@ def console_answers() -> dict[str, Any]:
     summary="The arm's state and safety status, from the robot gateway (read-only)",
     responses=problem_responses(503),
 )
-async def console_cell(request: Request) -> dict[str, Any]:
-    handlers = request.app.state.handlers
+async def console_cell(handlers: HandlersDep) -> dict[str, Any]:
     try:
         state = await handlers.gateway.send(gw.state())
     except ServiceError as exc:
@@ -98,11 +99,9 @@ IMAGE_NAME = re.compile(r"^(\d{3})-([\w.-]+)\.png$")
     summary="The images a run recorded, by step (failed steps' included)",
     responses=problem_responses(404),
 )
-def console_run_images(run_id: str, request: Request) -> dict[str, Any]:
-    store, handlers = request.app.state.store, request.app.state.handlers
+def console_run_images(run_id: str, store: StoreDep, handlers: HandlersDep) -> dict[str, Any]:
     with store.read() as session:
-        if session.get(RunRow, run_id) is None:
-            raise ProblemError(404, f"No run {run_id}", field="path.run_id")
+        found_or_404(session.get(RunRow, run_id), f"No run {run_id}", field="path.run_id")
     folder = handlers.images_dir / run_id
     names = sorted(p.name for p in folder.glob("*.png")) if folder.is_dir() else []
     images = []
