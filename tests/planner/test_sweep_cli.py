@@ -10,10 +10,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+
+from labpour.core.testing import eventually
 
 COARSE = [
     "--containers",
@@ -45,12 +46,13 @@ def keys(records: list[dict]) -> list[tuple]:
 def test_killed_sweep_continues_without_duplicates(tmp_path):
     out = tmp_path / "pool"
     proc = subprocess.Popen(sweep_cmd(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+    def a_pour_written() -> bool:
+        assert proc.poll() is None, "sweep ended early"
+        return len(lines(out / "pours.jsonl")) >= 1
+
     try:
-        deadline = time.monotonic() + 600
-        while len(lines(out / "pours.jsonl")) < 1:
-            assert proc.poll() is None, "sweep ended early"
-            assert time.monotonic() < deadline, "no pour finished in time"
-            time.sleep(1)
+        eventually(a_pour_written, 600, what="a finished pour in pours.jsonl", interval_s=1.0)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)  # the sweep and the pour it was running
         proc.wait()
