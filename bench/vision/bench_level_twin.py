@@ -15,7 +15,6 @@ on loopback ports, as deployed.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import tempfile
 import time
@@ -24,12 +23,11 @@ from typing import Any
 
 import httpx
 
+from bench.results import RESULTS, write_json, write_markdown
 from labpour.core.containers import get_container
-from labpour.core.provenance import provenance
+from labpour.core.provenance import machine
 from labpour.core.testing import serve_app
 
-ROOT = Path(__file__).resolve().parents[2]
-RESULTS = ROOT / "bench" / "results"
 OBJECTS = {"media_bottle": "Gibco_500mL", "flask_2": "Cell_Flask_160mL"}
 
 
@@ -107,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=3, help="gateway seeds 0, 1, ...: scenes the views are rendered in")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    started_on = machine()
 
     from labpour.gateway.app import create_app as gateway_app
     from labpour.gateway.settings import GatewaySettings
@@ -129,8 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                 httpx.Client(base_url=vision_url, timeout=120) as vi,
             ):
                 rows += views_of_one_scene(gw, vi, seed, args.levels)
-    result = {
-        **provenance(ROOT),
+    result: dict[str, Any] = {
         "levels": args.levels,
         "seeds": args.seeds,
         "rows": rows,
@@ -144,11 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         vessel: [summary([r for r in rows if (r["vessel"], r["seed"]) == (vessel, s)], "geometry") for s in range(args.seeds)]
         for vessel in OBJECTS.values()
     }
+    title = "The twin's camera through the vision service"
     lines = [
-        "# The twin's camera through the vision service",
-        "",
-        f"{result['date']} · commit {result['commit']} · {result['machine']}",
-        "",
         f"{args.levels} fills from 5 % to 95 % of capacity per container in each of {args.seeds} gateway seeds' scenes "
         f"(`python -m bench.vision.bench_level_twin --levels {args.levels} --seeds {args.seeds}`).",
         "",
@@ -168,9 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     for vessel, per_seed in result["geometry_by_seed"].items():
         cells = [f"{s['mape_pct']:.2f} / {s['worst_error_ml']:.1f}" if s["mape_pct"] is not None else "–" for s in per_seed]
         lines.append(f"| {vessel} | " + " | ".join(cells) + " |")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "vision_level_twin.md").write_text("\n".join(lines) + "\n")
-    (args.out / "vision_level_twin.json").write_text(json.dumps(result, indent=1))
+    write_markdown("vision_level_twin", title, lines, started_on=started_on, out=args.out)
+    write_json("vision_level_twin", result, started_on=started_on, out=args.out)
     print("\n".join(lines))
     return 0
 
