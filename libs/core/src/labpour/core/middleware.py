@@ -5,6 +5,9 @@ Done as a single pure-ASGI layer so the order of these steps is visible in one p
 2. read the body, refusing it with 413 past the limit (by Content-Length or as it streams);
 3. for a POST with ``Idempotency-Key``: replay, refuse (409) or run and remember;
 4. record latency and status per route template, and log one line per request.
+
+Steps 1 and 4 are functions (:func:`request_id_of`, :func:`record_request`) so that the one responder
+outside this layer, the conditional-GET fast path (``labpour.core.conditional``), does them the same way.
 """
 
 from __future__ import annotations
@@ -37,6 +40,24 @@ log = logging.getLogger("labpour.http")
 
 class BodyTooLarge(Exception):
     pass
+
+
+def request_id_of(presented: str | None) -> str:
+    """The request's id: the client's ``X-Request-ID`` (at most 128 characters), else a new one."""
+    return (presented or new_request_id())[:128]
+
+
+def request_id_header(request_id: str) -> tuple[bytes, bytes]:
+    """The response header that echoes the request id."""
+    return REQUEST_ID_HEADER.lower().encode(), request_id.encode()
+
+
+def record_request(metrics: ServiceMetrics, route: str, method: str, path: str, status: int, elapsed: float) -> None:
+    """Count and time one request under its route template; log one line for it (not for /health, /metrics)."""
+    metrics.requests.labels(route, method, str(status)).inc()
+    metrics.latency.labels(route, method).observe(elapsed)
+    if route not in ("/health", "/metrics"):
+        log.info("request", extra={"method": method, "path": path, "status": status, "duration_ms": round(elapsed * 1000, 2)})
 
 
 def _header(scope: Scope, name: str) -> str | None:
@@ -85,8 +106,7 @@ class KitMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        request_id = _header(scope, REQUEST_ID_HEADER) or new_request_id()
-        request_id = request_id[:128]
+        request_id = request_id_of(_header(scope, REQUEST_ID_HEADER))
         token = request_id_var.set(request_id)
         scope.setdefault("state", {})["request_id"] = request_id
         method, path = scope["method"], scope["path"]
@@ -99,7 +119,7 @@ class KitMiddleware:
                 status_holder["started"] = True
                 headers = list(message.get("headers", []))
                 if not any(k.lower() == REQUEST_ID_HEADER.lower().encode() for k, _ in headers):
-                    headers.append((REQUEST_ID_HEADER.lower().encode(), request_id.encode()))
+                    headers.append(request_id_header(request_id))
                 message["headers"] = headers
             await send(message)
 
@@ -141,13 +161,7 @@ class KitMiddleware:
             # The route template (set by the router) keeps the label set small: /runs/{run_id}, not ids.
             matched = scope.get("route")
             route = getattr(matched, "path", None) or "unmatched"
-            status = status_holder["status"]
-            self.metrics.requests.labels(route, method, str(status)).inc()
-            self.metrics.latency.labels(route, method).observe(elapsed)
-            if route not in ("/health", "/metrics"):
-                log.info(
-                    "request", extra={"method": method, "path": path, "status": status, "duration_ms": round(elapsed * 1000, 2)}
-                )
+            record_request(self.metrics, route, method, path, int(status_holder["status"]), elapsed)
             request_id_var.reset(token)
 
     async def _read_body(self, scope: Scope, receive: Receive) -> bytes:
