@@ -3,7 +3,9 @@
 ``create_app`` gives each service the same shape: lifespan start-up/shut-down, ``/health``
 (liveness, touches nothing), ``/ready`` (the service's own dependency checks; 503 with the
 reasons), ``/metrics`` (Prometheus text), problem+json errors, request ids and JSON logs,
-bearer auth on mutating routes, ``Idempotency-Key`` replay and a request body limit.
+bearer auth on mutating routes, ``Idempotency-Key`` replay and a request body limit; and, for the
+routes a service registers with ``labpour.core.conditional.add_conditional_get``, 304s answered
+before the kit's middleware and the routing.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 
 from labpour.core.auth import require_token_for_mutations
+from labpour.core.conditional import ConditionalGets, ConditionalRoute
 from labpour.core.idempotency import IdempotencyStore
 from labpour.core.middleware import KitMiddleware
 from labpour.core.observability import ServiceMetrics, configure_logging
@@ -98,7 +101,8 @@ def create_app(
     readiness: Sequence[ReadinessCheck] = (),
     idempotency: bool = True,
 ) -> FastAPI:
-    """Build a service app. ``app.state`` holds ``settings``, ``metrics`` and ``idempotency``."""
+    """Build a service app. ``app.state`` holds ``settings``, ``metrics``, ``idempotency`` and
+    ``conditional_gets`` (the routes registered with ``add_conditional_get``)."""
 
     @asynccontextmanager
     async def kit_lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -129,6 +133,8 @@ def create_app(
     app.state.metrics = ServiceMetrics(name)
     app.state.idempotency = None
     app.state.readiness = list(readiness)
+    conditional_gets: list[ConditionalRoute] = []
+    app.state.conditional_gets = conditional_gets
     install_problem_handlers(app)
 
     @app.get("/health", tags=["kit"], response_model=Health, summary="Liveness: answers while the process serves")
@@ -170,4 +176,6 @@ def create_app(
         max_body_bytes=settings.max_body_bytes,
         idempotency=lambda: app.state.idempotency,
     )
+    # Added last, so outside the kit's middleware: only Starlette's and FastAPI's error layers are outside it.
+    app.add_middleware(ConditionalGets, routes=conditional_gets, metrics=app.state.metrics, settings=settings)
     return app
