@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from labpour.core.testing import eventually, serve_app
 from labpour.orchestrator.app import create_app
 
-from .conftest import settings_for, stock_cell
+from .conftest import FLASK, settings_for, stock_cell
 
 PROBLEM = "application/problem+json"
 
@@ -51,6 +51,55 @@ def test_a_run_view_carries_an_etag_and_answers_304_while_unchanged(tmp_path) ->
         metrics = client.get("/metrics").text
         assert 'labpour_http_requests_total{method="GET",route="/runs/{run_id}",status="304"}' in metrics
         assert 'labpour_http_requests_total{method="GET",route="/runs/{run_id}",status="404"}' in metrics
+
+
+def test_a_poll_with_the_current_tag_gets_the_routes_304_and_a_changed_run_its_new_view(tmp_path) -> None:
+    """A conditional GET whose tag is current is answered before the routing (the kit's fast path);
+    one it leaves to the route (here: with If-Modified-Since, which neither evaluates) gets the same."""
+    with TestClient(create_app(settings_for(tmp_path, engine=False))) as client:
+        stock_cell(client)
+        run_id = client.post("/runs", json={"workflow": "change-media"}).json()["run_id"]
+        tag = client.get(f"/runs/{run_id}").headers["etag"]
+        fast = client.get(f"/runs/{run_id}", headers={"If-None-Match": tag, "X-Request-ID": "poll-2"})
+        by_route = client.get(f"/runs/{run_id}", headers={"If-None-Match": tag, "If-Modified-Since": "x"})
+        assert fast.status_code == by_route.status_code == 304 and fast.content == by_route.content == b""
+        assert set(fast.headers) == set(by_route.headers) == {"etag", "cache-control", "x-request-id"}
+        assert fast.headers["etag"] == tag and fast.headers["cache-control"] == "no-cache"
+        assert fast.headers["x-request-id"] == "poll-2" and len(by_route.headers["x-request-id"]) == 32
+        for header in (f"W/{tag}", f'"other", {tag}', f'"a",W/{tag} , "b"', "*"):
+            assert client.get(f"/runs/{run_id}", headers={"If-None-Match": header}).status_code == 304, header
+        # The run changes: the tag the poller holds is stale, it gets the view and its new tag.
+        assert client.post(f"/runs/{run_id}/cancel").status_code == 200
+        changed = client.get(f"/runs/{run_id}", headers={"If-None-Match": tag})
+        assert changed.status_code == 200 and changed.json()["status"] == "cancelled"
+        new = changed.headers["etag"]
+        assert new != tag and client.get(f"/runs/{run_id}", headers={"If-None-Match": new}).status_code == 304
+        assert client.get(f"/runs/{run_id}", headers={"If-None-Match": tag}).status_code == 200
+        for header in ("*", tag):
+            missing = client.get("/runs/run_missing", headers={"If-None-Match": header})
+            assert missing.status_code == 404 and missing.headers["content-type"].startswith(PROBLEM)
+            assert missing.json()["errors"][0]["field"] == "path.run_id"
+        metrics = client.get("/metrics").text
+        assert 'labpour_http_requests_total{method="GET",route="/runs/{run_id}",status="304"} 7.0' in metrics
+
+
+def test_a_conditional_poll_passes_the_same_auth_as_the_route(tmp_path) -> None:
+    """With tokens configured, reads are open and writes are not (the kit's policy): a conditional
+    GET gets what the route gives it, whatever its Authorization, and a write without a token is
+    still a 401."""
+    token = "op-token"
+    with TestClient(create_app(settings_for(tmp_path, auth_tokens=[token], engine=False))) as client:
+        authorized = {"Authorization": f"Bearer {token}"}
+        assert client.put("/inventory/flask_1", json=FLASK).status_code == 401
+        assert client.put("/inventory/flask_1", json=FLASK, headers=authorized).status_code == 200
+        run_id = client.post("/runs", json={"workflow": "analyze-growth"}, headers=authorized).json()["run_id"]
+        tag = client.get(f"/runs/{run_id}").headers["etag"]
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "Basic eDp5"}, authorized):
+            by_route = client.get(f"/runs/{run_id}", headers={"If-None-Match": tag, "If-Modified-Since": "x", **headers})
+            fast = client.get(f"/runs/{run_id}", headers={"If-None-Match": tag, **headers})
+            assert fast.status_code == by_route.status_code == 304, headers
+        refused = client.post(f"/runs/{run_id}/cancel", headers={"If-None-Match": tag})
+        assert refused.status_code == 401 and refused.headers["content-type"].startswith(PROBLEM)
 
 
 def test_a_run_view_changes_its_etag_with_every_step_the_engine_journals(client: TestClient) -> None:

@@ -11,11 +11,12 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from labpour.core.app import create_app as create_service_app
+from labpour.core.conditional import add_conditional_get
 from labpour.orchestrator import __version__
 from labpour.orchestrator.api.routes import inventory as inventory_routes
 from labpour.orchestrator.api.routes import runs as runs_routes
 from labpour.orchestrator.api.routes import workflows as workflow_routes
-from labpour.orchestrator.api.routes.runs import RunViewCache, RunViewFastPath, run_view
+from labpour.orchestrator.api.routes.runs import RunViewCache, RunViewFastPath, current_run_etag, run_view
 from labpour.orchestrator.console import router as console_router
 from labpour.orchestrator.engine import Engine
 from labpour.orchestrator.settings import OrchestratorSettings
@@ -71,6 +72,8 @@ def create_app(settings: OrchestratorSettings | None = None) -> FastAPI:
     )
     # Appended: the innermost of the app's middleware, inside the kit's.
     app.user_middleware.append(Middleware(RunViewFastPath, fastapi_app=app))
+    # A poll whose tag is current: 304 from the kit's fast path, outside the kit's middleware.
+    add_conditional_get(app, "/runs/{run_id}", current_run_etag(app))
     return app
 
 

@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session
 
 from labpour.core.app import problem_responses
 from labpour.core.clients import ServiceError
-from labpour.core.conditional import IF_NONE_MATCH, NOT_MODIFIED_RESPONSE, conditional_json, etag_of
+from labpour.core.conditional import IF_NONE_MATCH, NOT_MODIFIED_RESPONSE, CurrentETag, conditional_json, etag_of
 from labpour.core.contracts.orchestrator import (
     TERMINAL_STATUSES,
     EventType,
@@ -333,6 +333,12 @@ class RunViewCache:
                 self._views.popitem(last=False)
         return view
 
+    def current_etag(self, run_id: str) -> str | None:
+        """The tag of ``run_id``'s view while the cached view is current, else None (the kit's
+        conditional-GET fast path then leaves the request to the route, which builds the view)."""
+        view = self.get(run_id)
+        return view.etag if view is not None else None
+
     def load(self, run_id: str) -> CachedView:
         """The current view of ``run_id``, built from the database if need be (blocking: threadpool)."""
         view = self.get(run_id)
@@ -352,11 +358,26 @@ async def cached_view(request: Request, run_id: str) -> CachedView:
     return await run_in_threadpool(cache.load, run_id)
 
 
+def current_run_etag(app: FastAPI) -> CurrentETag:
+    """The lookup the app registers for ``GET /runs/{run_id}`` with the kit's conditional-GET fast
+    path (``labpour.core.conditional``): a cached view's tag, checked against the run's and the
+    store's versions on every call as :meth:`RunViewCache.get` checks them, so a tag is never
+    answered after the run, or the queue ahead of it, changed. None before the lifespan opened the store."""
+
+    def lookup(run_id: str) -> str | None:
+        cache: RunViewCache | None = getattr(app.state, "run_views", None)
+        return cache.current_etag(run_id) if cache is not None else None
+
+    return lookup
+
+
 class RunViewFastPath:
     """Answers ``GET /runs/{id}`` from the view cache before FastAPI routes the request: matching the
     route and solving its parameters took most of a cached view's time. A miss, and every other
     request, goes on to the app (whose route builds the view). It sits inside the kit's middleware,
-    so the request id, the metrics (under the route's template) and the log line are the same."""
+    so the request id, the metrics (under the route's template) and the log line are the same. A
+    conditional GET whose tag is current is answered before it, outside the kit's middleware, by the
+    kit's fast path (``current_run_etag``); the 304s that one leaves are answered here or by the route."""
 
     PATH = re.compile(r"/runs/([^/]+)")
 
