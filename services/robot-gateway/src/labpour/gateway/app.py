@@ -376,6 +376,7 @@ async def camera(
             elevation_deg=elevation,
             azimuth_deg=azimuth,
             look_at=(0.0, 0.0, 0.5 * obj.container.rim_height_m),
+            backdrop=mount.get("backdrop"),
         )
         gw.camera_cache[cache_key] = result
         while len(gw.camera_cache) > 16:
