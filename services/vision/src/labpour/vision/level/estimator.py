@@ -5,9 +5,12 @@ Before reading, the view is checked (each failure is a :class:`ViewProblem`, ans
 - the pose must put the whole vessel in front of the camera and inside the image;
 - the camera must look at the wall from the side, not from straight above (``MAX_ELEVATION_DEG``):
   from above the liquid line and the floor project to the same pixels;
-- where a vessel mask is given (the SDE's, see :mod:`labpour.vision.inference`), the vessel projected
-  from the catalogue must cover what the mask segments (``MIN_SILHOUETTE_IOU``): a wrong vessel name
-  or a wrong pose shows as a silhouette in the wrong place.
+- the outline of the vessel projected from the catalogue must lie on edges of the image
+  (:func:`outline_contrast`, at least ``MIN_OUTLINE_CONTRAST``): a wrong vessel name or a wrong pose
+  puts the outline where the image has no edge. Where the SDE's vessel mask is given, its overlap with
+  the projected silhouette is reported beside it (``silhouette_iou``); it does not decide, because the
+  SDE over-segments on an even backdrop, and the outline tells right from wrong names better on the
+  held-out renders (bench/results/vision_accuracy.md counts the refusals).
 
 A reading outside the elevations the model was trained on, or whose distribution is spread over
 many rows, is returned flagged ``low_confidence`` with the reason.
@@ -35,7 +38,10 @@ TRAINED_ELEVATION_DEG = (30.0, 70.0)
 # reads such low fills too high, often twice the volume, with a narrow interval (bench/results/vision_accuracy.md,
 # by fill). Such a reading is flagged and its interval reaches down to the empty vessel.
 NEAR_FLOOR_ROWS = 20
-MIN_SILHOUETTE_IOU = 0.5
+# Gradient on the projected outline over that in the bands just inside and outside it. On the held-out cell-mount
+# renders (backdrop) the right vessel scored 1.5-2.8 (5th-95th percentile), four wrong names 0.7-1.3.
+MIN_OUTLINE_CONTRAST = 1.2
+OUTLINE_BAND_PX = (3, 7)  # the comparison bands: from 3 to 7 px inside and outside the outline
 MIN_IN_VIEW_FRACTION = 0.97
 SILHOUETTE_RINGS = 24
 SILHOUETTE_ANGLES = 48
@@ -94,6 +100,28 @@ def silhouette(container: Any, pose: CameraPose, intrinsics: Intrinsics) -> tupl
     return mask.astype(bool), float(inside.mean())
 
 
+def outline_contrast(rgb: np.ndarray, mask: np.ndarray) -> float:
+    """How strongly the image has an edge along the boundary of ``mask`` (H×W bool, the projected vessel):
+    the mean gradient magnitude on the boundary over the mean in the bands just inside and outside it."""
+    grey = cv2.cvtColor(cv2.medianBlur(np.ascontiguousarray(rgb), 3), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    grey = cv2.GaussianBlur(grey, (0, 0), 1.5)
+    magnitude = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
+    m = mask.astype(np.uint8)
+
+    def grown(px: int) -> np.ndarray:
+        return cv2.dilate(m, np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+
+    def shrunk(px: int) -> np.ndarray:
+        return cv2.erode(m, np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+
+    near, far = OUTLINE_BAND_PX
+    boundary = grown(1) & ~shrunk(1)
+    bands = (grown(far) & ~grown(near)) | (shrunk(near) & ~shrunk(far))
+    if not boundary.any() or not bands.any():
+        return 0.0
+    return float(magnitude[boundary].mean() / (magnitude[bands].mean() + 1e-3))
+
+
 class LevelEstimator:
     """Loads ``level.onnx`` and its calibration from the models folder's manifest; thread-safe (an ONNX Runtime
     session is)."""
@@ -122,12 +150,14 @@ class LevelEstimator:
         container: Any,
         pose: CameraPose,
         intrinsics: Intrinsics,
+        rgb: np.ndarray | None = None,
         vessel_mask: np.ndarray | None = None,
         mask_intrinsics: Intrinsics | None = None,
     ) -> tuple[float, float | None]:
         """(elevation in degrees, silhouette IoU with ``vessel_mask`` or None); raises ViewProblem.
 
-        ``mask_intrinsics`` are those of the view the mask was segmented in (the same camera pose)."""
+        ``rgb`` is the image taken with ``intrinsics`` (its edges check the outline); ``mask_intrinsics`` are those
+        of the view the mask was segmented in (the same camera pose)."""
         mask, in_view = silhouette(container, pose, intrinsics)
         if in_view < MIN_IN_VIEW_FRACTION:
             where = "behind the camera" if in_view == 0 else "partly outside the image"
@@ -150,17 +180,19 @@ class LevelEstimator:
         iou = None
         if vessel_mask is not None:
             segmented = vessel_mask.astype(bool)
-            if mask_intrinsics is not None:
-                mask, _ = silhouette(container, pose, mask_intrinsics)
-            union = (segmented | mask).sum()
-            iou = float((segmented & mask).sum() / union) if union else 0.0
-            if iou < MIN_SILHOUETTE_IOU:
+            in_mask_view = silhouette(container, pose, mask_intrinsics)[0] if mask_intrinsics is not None else mask
+            union = (segmented | in_mask_view).sum()
+            iou = float((segmented & in_mask_view).sum() / union) if union else 0.0
+        if rgb is not None:
+            contrast = outline_contrast(rgb, mask)
+            if contrast < MIN_OUTLINE_CONTRAST:
                 raise ViewProblem(
-                    f"the image does not show {container.name} where the camera pose puts it (segmented vessel "
-                    f"and projected catalogue silhouette overlap {iou:.2f} IoU, at least {MIN_SILHOUETTE_IOU} "
-                    f"expected): a wrong vessel name or camera pose",
+                    f"the image does not show {container.name} where the camera pose puts it (the image's edges "
+                    f"along the projected catalogue outline are {contrast:.2f} × those beside it, at least "
+                    f"{MIN_OUTLINE_CONTRAST} expected): a wrong vessel name or camera pose",
                     field="body.vessel",
                     kind="vessel-mismatch",
+                    outline_contrast=contrast,
                     silhouette_iou=iou,
                 )
         return elevation, iou
@@ -173,7 +205,7 @@ class LevelEstimator:
         import time
 
         t0 = time.perf_counter()
-        elevation, iou = self.check_view(container, pose, intrinsics, segmentation.masks[0], segmentation.view_intrinsics)
+        elevation, iou = self.check_view(container, pose, intrinsics, rgb, segmentation.masks[0], segmentation.view_intrinsics)
         t1 = time.perf_counter()
         strip = strips.extract_strip(
             rgb, container, pose, intrinsics, segmentation.probabilities[1], segmentation.view_intrinsics
