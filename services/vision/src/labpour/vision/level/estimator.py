@@ -104,7 +104,7 @@ def outline_contrast(rgb: np.ndarray, mask: np.ndarray) -> float:
     """How strongly the image has an edge along the boundary of ``mask`` (H×W bool, the projected vessel):
     the mean gradient magnitude on the boundary over the mean in the bands just inside and outside it."""
     grey = cv2.cvtColor(cv2.medianBlur(np.ascontiguousarray(rgb), 3), cv2.COLOR_RGB2GRAY).astype(np.float32)
-    grey = cv2.GaussianBlur(grey, (0, 0), 1.5)
+    grey = np.asarray(cv2.GaussianBlur(grey, (0, 0), 1.5), dtype=np.float32)
     magnitude = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
     m = mask.astype(np.uint8)
 
