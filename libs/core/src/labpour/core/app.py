@@ -55,7 +55,8 @@ PROBLEM_RESPONSES = problem_responses(400, 401, 409, 413, 422)
 
 def _problems_as_problem_json(app: FastAPI) -> None:
     """Document problem responses under application/problem+json (the media type they are sent with), with the
-    Problem schema; FastAPI would list them as application/json."""
+    Problem schema; FastAPI would list them under the route's media type (application/json, or text/event-stream
+    for an SSE route)."""
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -66,10 +67,10 @@ def _problems_as_problem_json(app: FastAPI) -> None:
             for operation in operations.values():
                 for response in operation.get("responses", {}).values():
                     content = response.get("content", {})
-                    body = content.get("application/json", {})
-                    if body.get("schema", {}).get("$ref", "").endswith("/Problem"):
-                        content.pop("application/json")
-                        content[PROBLEM_MEDIA_TYPE] = body
+                    for media_type, body in list(content.items()):
+                        if body.get("schema", {}).get("$ref", "").endswith("/Problem"):
+                            content.pop(media_type)
+                            content[PROBLEM_MEDIA_TYPE] = body
         return schema
 
     app.openapi = openapi  # type: ignore[method-assign]

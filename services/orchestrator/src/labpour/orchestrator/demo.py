@@ -46,11 +46,10 @@ def follow(client: httpx.Client, run_id: str, workflow: str, out: Any = sys.stdo
                 "GET", f"/runs/{run_id}/events", headers={"Last-Event-ID": str(last)}, timeout=httpx.Timeout(30.0, read=60.0)
             ) as reply:
                 for line in reply.iter_lines():
-                    if line.startswith("id: "):
-                        last = int(line[4:])
                     if not line.startswith("data: "):
                         continue
                     event = json.loads(line[6:])
+                    last = event["seq"]  # the event's id
                     _print_event(client, run_id, workflow, event, out)
                     if event["type"] == "run.waitingForOperator":
                         return

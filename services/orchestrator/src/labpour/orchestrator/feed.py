@@ -2,11 +2,12 @@
 
 The store publishes every event a write committed, in commit order (writes are serialised by the
 store's write lock), to the channel of its run. A channel exists while someone subscribes to the
-run; it keeps the events as encoded SSE frames, so fifty subscribers cost one encoding, and wakes
-each subscriber on its own event loop. A subscriber reads the run's earlier events from the
-database once, after subscribing, and then only what the channel holds: nothing polls the
-database per client. Events written by another process reach a stream through the database read
-that follows each keep-alive (see ``KEEPALIVE_S`` in the app).
+run; it keeps the events as FastAPI ``ServerSentEvent`` objects with their JSON already encoded, so
+fifty subscribers cost one JSON encoding (FastAPI's ``EventSourceResponse`` writes the SSE framing),
+and wakes each subscriber on its own event loop. A subscriber reads the run's earlier events from
+the database once, after subscribing, and then only what the channel holds: nothing polls the
+database per client. Events written by another process reach a stream through the database read it
+does after each quiet ``RESYNC_S`` (in the run routes).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
+from fastapi.sse import ServerSentEvent
+
 from labpour.core.contracts.orchestrator import EventType
 
 FINISHED_EVENT = EventType.RUN_FINISHED
@@ -30,12 +33,12 @@ FINISHED_EVENT = EventType.RUN_FINISHED
 class Frame:
     seq: int
     type: str
-    data: bytes  # the encoded SSE message
+    event: ServerSentEvent  # its id, its event name and its JSON, encoded once for every subscriber
 
 
 def sse_frame(seq: int, run_id: str, type_: str, at: str, data: dict[str, Any]) -> Frame:
     payload = {"seq": seq, "run_id": run_id, "type": type_, "at": at, "data": data}
-    return Frame(seq, type_, f"id: {seq}\nevent: {type_}\ndata: {json.dumps(payload)}\n\n".encode())
+    return Frame(seq, type_, ServerSentEvent(id=str(seq), event=type_, raw_data=json.dumps(payload)))
 
 
 class Subscription:

@@ -11,10 +11,11 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import APIRouter, FastAPI, Header, Query, Request
+from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request
 from fastapi import Path as FastAPIPath
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -508,9 +509,10 @@ def abort_run(run_id: str, store: StoreDep, engine: EngineDep, body: OperatorAct
     return _operator(run_id, store, engine, "abort", body)
 
 
-# A stream with nothing to send writes a comment this often (proxies drop idle connections) and
-# reads the database once: events that another process wrote reach it that way.
-KEEPALIVE_S = 10.0
+# A stream with nothing to send reads the database this often: events that another process wrote reach
+# it that way. While it sends nothing, FastAPI's EventSourceResponse writes its keep-alive comment
+# (``: ping``, every 15 s) so proxies keep the connection.
+RESYNC_S = 10.0
 
 
 def _events_since(store: Store, run_id: str, after: int) -> tuple[list[Frame], bool]:
@@ -523,56 +525,56 @@ def _events_since(store: Store, run_id: str, after: int) -> tuple[list[Frame], b
     return [sse_frame(ev.seq, ev.run_id, ev.type, ev.at, ev.data) for ev in events], finished
 
 
-@router.get(
-    "/runs/{run_id}/events",
-    tags=["runs"],
-    summary="Server-Sent Events of a run (resumes at Last-Event-ID)",
-    response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}}, **problem_responses(404)},
-)
-async def run_events(
+async def stream_start(
     run_id: str, request: Request, last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None
-) -> StreamingResponse:
-    store, _, _ = app_state(request)
-    await cached_view(request, run_id)  # 404 for an unknown run, before the stream starts
+) -> int:
+    """The seq a stream starts after; a 404 or 422 here, before the stream's 200 is sent."""
+    await cached_view(request, run_id)  # 404 for an unknown run
     try:
         start = int(last_event_id) if last_event_id else 0
     except ValueError as exc:
         raise ProblemError(422, "Last-Event-ID must be an event id", field="header.Last-Event-ID") from exc
     if not 0 <= start <= MAX_EVENT_ID:
         raise ProblemError(422, f"Last-Event-ID must be an event id in [0, {MAX_EVENT_ID}]", field="header.Last-Event-ID")
+    return start
 
-    async def stream() -> AsyncIterator[bytes]:
-        after, finished = start, False
-        # Subscribed before the database is read: an event committed in between is in both, and
-        # dropped once by its seq.
-        with store.feed.subscribe(run_id) as sub:
-            frames, finished = await run_in_threadpool(_events_since, store, run_id, after)
-            while True:
-                for frame in frames:
-                    if frame.seq > after:
-                        after = frame.seq
-                        finished = finished or frame.type == FINISHED_EVENT
-                        yield frame.data
-                live = sub.frames_after(after)
-                if live is None:  # the channel dropped some already: read those back
-                    frames, ended = await run_in_threadpool(_events_since, store, run_id, after)
-                    finished = finished or ended
-                    continue
-                if live:
-                    frames = live
-                    continue
-                if finished:
-                    return
-                if not await sub.wait(KEEPALIVE_S):
-                    yield b": keep-alive\n\n"
-                    frames, finished = await run_in_threadpool(_events_since, store, run_id, after)
-                else:
-                    frames = []
 
-    return StreamingResponse(
-        stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
-    )
+@router.get(
+    "/runs/{run_id}/events",
+    tags=["runs"],
+    summary="Server-Sent Events of a run (resumes at Last-Event-ID)",
+    response_class=EventSourceResponse,
+    responses=problem_responses(404),
+)
+async def run_events(
+    run_id: str, request: Request, start: Annotated[int, Depends(stream_start)]
+) -> AsyncIterator[ServerSentEvent]:
+    store, _, _ = app_state(request)
+    after, finished = start, False
+    # Subscribed before the database is read: an event committed in between is in both, and dropped
+    # once by its seq.
+    with store.feed.subscribe(run_id) as sub:
+        frames, finished = await run_in_threadpool(_events_since, store, run_id, after)
+        while True:
+            for frame in frames:
+                if frame.seq > after:
+                    after = frame.seq
+                    finished = finished or frame.type == FINISHED_EVENT
+                    yield frame.event
+            live = sub.frames_after(after)
+            if live is None:  # the channel dropped some already: read those back
+                frames, ended = await run_in_threadpool(_events_since, store, run_id, after)
+                finished = finished or ended
+                continue
+            if live:
+                frames = live
+                continue
+            if finished:
+                return
+            if not await sub.wait(RESYNC_S):
+                frames, finished = await run_in_threadpool(_events_since, store, run_id, after)
+            else:
+                frames = []
 
 
 @router.get(
