@@ -13,9 +13,10 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TypedDict
 
 import numpy as np
+from numpy.typing import NDArray
 
 from labpour.gateway.kinematics import JOINT_LOWER, JOINT_SPEED_LIMIT, JOINT_UPPER, UR5eKinematics, se3_to_pose
 from labpour.gateway.motion import CONTROL_PERIOD_S, MotionError, movej_path, movel_path
@@ -83,6 +84,29 @@ class PaceClock:
 
 CollisionCheck = Callable[[np.ndarray], "str | None"]
 RegisterValue = int | float | bool
+
+
+class RobotSnapshot(TypedDict):
+    """The arm's state at one instant (``Robot.snapshot``): joints as arrays, the rest as plain values."""
+
+    time: float
+    q: NDArray[np.float64]
+    qd: NDArray[np.float64]
+    q_target: NDArray[np.float64]
+    qd_target: NDArray[np.float64]
+    tcp_pose: list[float]
+    tcp_speed: list[float]
+    target_tcp_pose: list[float]
+    elbow: list[float]
+    tcp_offset: list[float]
+    robot_mode: str
+    safety_mode: str
+    digital_out: list[bool]
+    digital_in: list[bool]
+    tool_out: list[bool]
+    gripper_mm: float
+    analog_out: list[float]
+    analog_in: list[float]
 
 
 class Robot:
@@ -185,7 +209,7 @@ class Robot:
                 return self.sim_time
             return self.sim_time + max(0.0, time.perf_counter() - self._last_step_wall)
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> RobotSnapshot:
         with self.lock:
             cart = self._cart_state()
             return {

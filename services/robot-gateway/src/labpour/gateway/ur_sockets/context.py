@@ -84,7 +84,7 @@ class ArmState:
     def of(cls, robot: Robot) -> ArmState:
         s = robot.snapshot()
         return cls(
-            time=float(cast(float, s["time"])),
+            time=s["time"],
             q=_floats(s["q"]),
             qd=_floats(s["qd"]),
             q_target=_floats(s["q_target"]),
@@ -94,8 +94,8 @@ class ArmState:
             target_tcp_pose=_floats(s["target_tcp_pose"]),
             elbow=_floats(s["elbow"]),
             tcp_offset=_floats(s["tcp_offset"]),
-            robot_mode=RobotMode[cast(str, s["robot_mode"])],
-            safety_mode=SafetyMode[cast(str, s["safety_mode"])],
+            robot_mode=RobotMode[s["robot_mode"]],
+            safety_mode=SafetyMode[s["safety_mode"]],
             digital_out=_flags(s["digital_out"]),
             digital_in=_flags(s["digital_in"]),
             tool_out=_flags(s["tool_out"]),
