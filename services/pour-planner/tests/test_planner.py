@@ -215,3 +215,17 @@ def test_a_plans_estimate_is_within_its_bound_of_the_exact_evaluation():
             for a, h in zip(rng.uniform(lo[1] - 2, hi[1] + 2, 200), rng.uniform(lo[2] - 0.1, hi[2] + 0.1, 200), strict=True):
                 (recv, spill), (recv_exact, spill_exact) = section.estimate(float(a), float(h)), section.at(float(a), float(h))
                 assert abs(recv - recv_exact) <= received_bound and abs(spill - spill_exact) <= spilled_bound
+
+
+def test_a_pair_fits_without_hinges_and_predicts_without_the_correction_where_asked():
+    sl = make_slice(n=150, seed=2, noise=0.5)
+    plain = PairModel(sl, hinges=False)
+    assert plain.poured.excess_knots.size == 0 and plain.spill.excess_knots.size == 0
+    assert plain.poured.angle_terms() <= PairModel(sl).poured.angle_terms()
+    x = sl.inputs
+    received, spilled = plain.predict_rows(x, correction=False)
+    # the surfaces alone, through the same clipping: what leaves the container is the poured surface's
+    assert np.allclose(received + spilled, np.clip(plain.poured(x), 0.0, sl.start_ml), atol=1e-9)
+    corrected, _ = plain.predict_rows(x)
+    assert not np.allclose(received, corrected)
+    assert np.sqrt(np.mean((corrected - sl.received_ml) ** 2)) < np.sqrt(np.mean((received - sl.received_ml) ** 2))

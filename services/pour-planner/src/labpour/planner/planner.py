@@ -69,9 +69,10 @@ class Plan:
 
 
 class PairModel:
-    """Surfaces and lookup table for one (pouring container, receiver) pair."""
+    """Surfaces and lookup table for one (pouring container, receiver) pair. ``hinges=False`` fits both surfaces
+    without their excess hinges (``MonotoneSurface.fit``; the planner keeps the default)."""
 
-    def __init__(self, sl: PoolSlice) -> None:
+    def __init__(self, sl: PoolSlice, hinges: bool = True) -> None:
         self.sl = sl
         x = sl.inputs
         self.box = Box(x.min(axis=0), x.max(axis=0))
@@ -80,8 +81,8 @@ class PairModel:
         # What leaves the container and what misses the receiver each grow with every input; the received volume
         # does not (a steeper or longer pour throws the stream past a narrow opening), so it is their difference.
         poured = sl.received_ml + sl.spilled_ml
-        self.poured = MonotoneSurface(self.box, static, scale).fit(x, poured)
-        self.spill = MonotoneSurface(self.box, static, scale).fit(x, sl.spilled_ml)
+        self.poured = MonotoneSurface(self.box, static, scale).fit(x, poured, hinges)
+        self.spill = MonotoneSurface(self.box, static, scale).fit(x, sl.spilled_ml, hinges)
         # Each surface corrected by its own residuals near the simulated pours (surface.ResidualCorrection).
         surfaces = self._surfaces(x)
         self.correction = ResidualCorrection(static, self.box, x, np.column_stack([poured, sl.spilled_ml]) - surfaces)
@@ -154,9 +155,11 @@ class PairModel:
         r = self.sl.ranges()
         return {k: [round(v[0], 3), round(v[1], 3)] for k, v in r.items()}
 
-    def predict_rows(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(received, spilled) mL at rows of (start volume, stop angle, hold)."""
-        corrected = self._surfaces(x) + self.correction(x)
+    def predict_rows(self, x: FloatArray, correction: bool = True) -> tuple[FloatArray, FloatArray]:
+        """(received, spilled) mL at rows of (start volume, stop angle, hold); ``correction=False``: from the
+        surfaces alone, without the residual correction (plans always use it)."""
+        surfaces = self._surfaces(x)
+        corrected = surfaces + self.correction(x) if correction else surfaces
         return self._corrected(x[:, 0], corrected[:, 0], corrected[:, 1])
 
     def _surfaces(self, x: FloatArray) -> FloatArray:

@@ -203,15 +203,16 @@ class MonotoneSurface:
         wide = {c: i for i, c in enumerate(_column_triples(other.excess_knots.size))}
         return np.array([wide[c] for c in _column_triples(self.excess_knots.size)], dtype=np.intp)
 
-    def fit(self, x: FloatArray, y: FloatArray) -> MonotoneSurface:
+    def fit(self, x: FloatArray, y: FloatArray, hinges: bool = True) -> MonotoneSurface:
         """Fit with and without the excess hinges and keep the variant that predicts held-out rows better
         (5-fold cross-validation): the hinges help where the pool resolves the flow onset, and only overfit
-        where it does not."""
+        where it does not. ``hinges=False`` fits without them, with no cross-validation (to measure what they
+        bring: bench/planner/bench_surface_cv.py)."""
         x = np.atleast_2d(np.asarray(x, dtype=np.float64))
         y = np.asarray(y, dtype=np.float64)
         excess = self.static(x[:, 0], x[:, 1]) / self.scale
         flowing = excess[excess > 0]
-        knots = np.quantile(flowing, EXCESS_QUANTILES) if len(flowing) >= 10 else np.zeros(0)
+        knots = np.quantile(flowing, EXCESS_QUANTILES) if hinges and len(flowing) >= 10 else np.zeros(0)
         self.excess_knots = knots
         if knots.size and len(x) >= 50:  # enough rows to cross-validate
             with_hinges = self._cv_rmse(x, y)
@@ -381,8 +382,8 @@ class ResidualCorrection:
     volume, stop angle past the flow onset, hold time).
 
     The surface's few global terms cannot follow the sharp rise of the flow a few degrees past the onset at every
-    fill level; measured by 10-fold cross-validation of the received volume on the shipped pool, the correction
-    takes the bottle's RMSE from 10.43 to 5.54 mL and the flask's from 1.36 to 0.85 mL. The angle is measured from the
+    fill level; what the correction gains, 10-fold cross-validated on the shipped pool, is in
+    bench/results/planner_surface_cv.md (bench/planner/bench_surface_cv.py). The angle is measured from the
     onset because that is where the flow starts at every start volume. The corrected prediction is no longer
     monotone by construction; it follows the pool's pours instead.
     """
