@@ -27,7 +27,7 @@ RIDGE = 1e-3
 EXCESS_QUANTILES = (0.2, 0.4, 0.6, 0.8)  # of the pool's volumes above the lip, where flow is
 # Kernel widths of the residual correction: a tenth of the start range, 3 degrees of stop angle past the flow onset, a
 # fifth of the hold range. Chosen by 10-fold cross-validation on the shipped pool (27 combinations of half, once and
-# twice these); both pairs land within 0.2 mL of their best combination with these.
+# twice these; bench/results/planner_surface_cv.md measures the chosen ones).
 CORRECTION_START_FRACTION = 0.1
 CORRECTION_PAST_ONSET_DEG = 3.0
 CORRECTION_HOLD_FRACTION = 0.2
