@@ -101,16 +101,16 @@ vision-retrain: venv
 	nice -n 10 $(PY) -m labpour.vision.retrain --count 5451 --sde-minutes 120 --lve-minutes 30
 
 # The level reader's renders (600 views of the catalogue, 1,000 from the cell camera's mount and 200 from its
-# two sides of the media bottle and flask at the twin's 8 spp, both on the cell's backdrop: about 40 min on two
-# cores shared with other work, each folder's generate_summary.json says how long; resumable),
+# two sides of the media bottle and flask at the twin's 8 spp: about 40 min on two cores shared with other work,
+# each folder's generate_summary.json says how long; resumable),
 # then its training and export (about 15-20 min).
 vision-data: venv
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level --count 600 --workers 2
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level-cell --count 1000 --seed 9000 --workers 2 \
-		--vessels Gibco_500mL,Cell_Flask_160mL --elevation-deg 40,50 --distance-m 0.25,0.35 --backdrop grey
+		--vessels Gibco_500mL,Cell_Flask_160mL --elevation-deg 40,50 --distance-m 0.25,0.35
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level-twin --count 200 --seed 12000 --workers 2 \
 		--spp 8 --vessels Gibco_500mL,Cell_Flask_160mL --elevation-deg 42,48 --distance-m 0.27,0.33 \
-		--azimuth-deg "160,200;250,290" --backdrop grey
+		--azimuth-deg "160,200;250,290"
 
 vision-level: vision-data
 	nice -n 10 $(PY) -m labpour.vision.level.train --data var/vision/level var/vision/level-cell var/vision/level-twin \

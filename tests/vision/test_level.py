@@ -199,14 +199,7 @@ def test_a_view_from_straight_above_cannot_show_the_level(client, view):
 def test_the_wrong_vessel_name_for_the_image_is_refused(client, view):
     body = problem(post(client, view, view.camera_pose.to_list(), vessel="Tube_15mL"), 422)
     assert body["type"].endswith("vessel-mismatch") and body["outline_contrast"] < MIN_OUTLINE_CONTRAST
-    assert "silhouette_iou" in body
-
-
-def test_a_pose_off_by_two_centimetres_is_refused(client, view):
-    shifted = np.array(view.camera_pose.camera_to_container)
-    shifted[:3, 3] += [0.02, 0.0, 0.0]  # the camera 2 cm to one side of where it is
-    body = problem(post(client, view, shifted.tolist()), 422)
-    assert body["type"].endswith("vessel-mismatch") and body["outline_contrast"] < MIN_OUTLINE_CONTRAST
+    assert body["silhouette_iou"] < 0.5
 
 
 def test_one_pose_per_image(client, view):

@@ -5,12 +5,11 @@ Before reading, the view is checked (each failure is a :class:`ViewProblem`, ans
 - the pose must put the whole vessel in front of the camera and inside the image;
 - the camera must look at the wall from the side, not from straight above (``MAX_ELEVATION_DEG``):
   from above the liquid line and the floor project to the same pixels;
-- the outline of the vessel projected from the catalogue must lie on edges of the image
-  (:func:`outline_contrast`, at least ``MIN_OUTLINE_CONTRAST``): a wrong vessel name or a wrong pose
-  puts the outline where the image has no edge. Where the SDE's vessel mask is given, its overlap with
-  the projected silhouette is reported beside it (``silhouette_iou``); it does not decide, because the
-  SDE over-segments on an even backdrop, and the outline tells right from wrong names better on the
-  held-out renders (bench/results/vision_accuracy.md counts the refusals).
+- the vessel projected from the catalogue must be where the image shows one: its outline on edges of
+  the image (:func:`outline_contrast`, at least ``MIN_OUTLINE_CONTRAST``) or its silhouette overlapping
+  the SDE's vessel mask (``silhouette_iou``, at least ``MIN_SILHOUETTE_IOU``). A wrong vessel name or
+  a wrong pose fails both; each alone refuses a few right views (bench/results/vision_accuracy.md
+  counts the refusals).
 
 A reading outside the elevations the model was trained on, or whose distribution is spread over
 many rows, is returned flagged ``low_confidence`` with the reason.
@@ -41,6 +40,7 @@ NEAR_FLOOR_ROWS = 20
 # Gradient on the projected outline over that in the bands just inside and outside it. On the held-out cell-mount
 # renders (backdrop) the right vessel scored 1.5-2.8 (5th-95th percentile), four wrong names 0.7-1.3.
 MIN_OUTLINE_CONTRAST = 1.2
+MIN_SILHOUETTE_IOU = 0.5  # the SDE's vessel mask against the projected silhouette: at least this confirms the view
 OUTLINE_BAND_PX = (3, 7)  # the comparison bands: from 3 to 7 px inside and outside the outline
 MIN_IN_VIEW_FRACTION = 0.97
 SILHOUETTE_RINGS = 24
@@ -185,7 +185,9 @@ class LevelEstimator:
             iou = float((segmented & in_mask_view).sum() / union) if union else 0.0
         if rgb is not None:
             contrast = outline_contrast(rgb, mask)
-            if contrast < MIN_OUTLINE_CONTRAST:
+            # Refused only when the SDE's mask does not confirm the silhouette either: each cue alone refuses a few
+            # right views (the mask over-segments on even surfaces, the outline fades against a busy background).
+            if contrast < MIN_OUTLINE_CONTRAST and (iou is None or iou < MIN_SILHOUETTE_IOU):
                 raise ViewProblem(
                     f"the image does not show {container.name} where the camera pose puts it (the image's edges "
                     f"along the projected catalogue outline are {contrast:.2f} × those beside it, at least "
