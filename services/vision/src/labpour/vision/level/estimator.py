@@ -37,8 +37,8 @@ TRAINED_ELEVATION_DEG = (30.0, 70.0)
 # reads such low fills too high, often twice the volume, with a narrow interval (bench/results/vision_accuracy.md,
 # by fill). Such a reading is flagged and its interval reaches down to the empty vessel.
 NEAR_FLOOR_ROWS = 20
-# Gradient on the projected outline over that in the bands just inside and outside it. On the held-out cell-mount
-# renders (backdrop) the right vessel scored 1.5-2.8 (5th-95th percentile), four wrong names 0.7-1.3.
+# Gradient on the projected outline over that in the bands just inside and outside it (chosen on held-out renders of
+# right and wrong vessel names; CHANGELOG).
 MIN_OUTLINE_CONTRAST = 1.2
 MIN_SILHOUETTE_IOU = 0.5  # the SDE's vessel mask against the projected silhouette: at least this confirms the view
 OUTLINE_BAND_PX = (3, 7)  # the comparison bands: from 3 to 7 px inside and outside the outline
@@ -183,11 +183,12 @@ class LevelEstimator:
             in_mask_view = silhouette(container, pose, mask_intrinsics)[0] if mask_intrinsics is not None else mask
             union = (segmented | in_mask_view).sum()
             iou = float((segmented & in_mask_view).sum() / union) if union else 0.0
-        if rgb is not None:
+        # Refused only when neither cue confirms the vessel: each alone refuses a few right views (the mask
+        # over-segments on even surfaces, the outline fades against a busy background). The outline is only
+        # looked at when the mask does not already confirm it.
+        if rgb is not None and (iou is None or iou < MIN_SILHOUETTE_IOU):
             contrast = outline_contrast(rgb, mask)
-            # Refused only when the SDE's mask does not confirm the silhouette either: each cue alone refuses a few
-            # right views (the mask over-segments on even surfaces, the outline fades against a busy background).
-            if contrast < MIN_OUTLINE_CONTRAST and (iou is None or iou < MIN_SILHOUETTE_IOU):
+            if contrast < MIN_OUTLINE_CONTRAST:
                 raise ViewProblem(
                     f"the image does not show {container.name} where the camera pose puts it (the image's edges "
                     f"along the projected catalogue outline are {contrast:.2f} × those beside it, at least "
