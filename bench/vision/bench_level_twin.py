@@ -1,20 +1,23 @@
 """The camera as an instrument: the twin's camera, the vision service, and how close the volume comes.
 
 For the media bottle (Gibco_500mL) and a flask (Cell_Flask_160mL), ten fills from 5 % to 95 % of the
-container's capacity, in the scenes of ``--seeds`` gateway seeds (each draws its own light, table, glass and
-liquid colour, so one seed's ten views are not the whole story): ``POST /reset {"liquid_ml": {...}}`` on the
-gateway, ``GET /camera`` (the cell's fixed camera), then ``POST /estimate-volume`` on the vision service
-with the image, the intrinsics and the camera pose from the reply's headers (method geometry). Side by
-side, the same images without the pose (the paper's SDE + LVE with the vessel volume). Both services run
-on loopback ports, as deployed.
+container's capacity, in the scenes of ``--seeds`` gateway seeds (a seed draws each object's scene once: its
+bench, lamp, glass and liquid tint, as a fixed camera sees the same bench every time, so a seed's ten fills share
+one scene and the seeds are the sample of cells): ``POST /reset {"liquid_ml": {...}}`` on the gateway,
+``GET /camera`` (the cell's fixed camera, views 1 and 2), then ``POST /estimate-volume`` on the vision service
+with the image, the intrinsics and the camera pose from the reply's headers (method geometry), for view 1
+alone and for both views together as the orchestrator sends them. Side by side, view 1 without the pose (the
+paper's SDE + LVE with the vessel volume). Both services run on loopback ports, as deployed.
 
-``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 3]`` prints a table and writes
+``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 5]`` prints a table and writes
 ``bench/results/vision_level_twin.{md,json}`` (date, commit, machine).
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
+import json
 import statistics
 import tempfile
 import time
@@ -29,6 +32,8 @@ from labpour.core.provenance import machine
 from labpour.core.testing import serve_app
 
 OBJECTS = {"media_bottle": "Gibco_500mL", "flask_2": "Cell_Flask_160mL"}
+# geometry: view 1 with its pose; two_views: views 1 and 2 together, as the orchestrator asks; sde_lve: view 1, no pose.
+METHODS = ("geometry", "two_views", "sde_lve")
 
 
 def estimate(vision: httpx.Client, png: bytes, headers: dict[str, str], vessel: str, with_pose: bool) -> dict[str, Any]:
@@ -48,6 +53,32 @@ def estimate(vision: httpx.Client, png: bytes, headers: dict[str, str], vessel: 
         "low_ml": body["interval_low_ml"],
         "high_ml": body["interval_high_ml"],
         "low_confidence": body.get("low_confidence", False),
+        "ms": elapsed,
+    }
+
+
+def estimate_two_views(vision: httpx.Client, shots: list[httpx.Response], vessel: str) -> dict[str, Any]:
+    """Both views in one request, with each view's pose, as the orchestrator sends them (JSON)."""
+    fx, fy, cx, cy = (float(v) for v in shots[0].headers["x-intrinsics"].split(","))
+    body = {
+        "images_base64": [base64.b64encode(shot.content).decode() for shot in shots],
+        "vessel": vessel,
+        "intrinsics": {"fx": fx, "fy": fy, "cx": cx, "cy": cy},
+        "camera_poses": [json.loads(shot.headers["x-camera-pose"]) for shot in shots],
+    }
+    started = time.perf_counter()
+    reply = vision.post("/estimate-volume", json=body)
+    elapsed = (time.perf_counter() - started) * 1000
+    if reply.status_code != 200:
+        return {"status": reply.status_code, "detail": reply.json().get("detail"), "ms": elapsed}
+    answer = reply.json()
+    return {
+        "status": 200,
+        "volume_ml": answer["volume_ml"],
+        "low_ml": answer["interval_low_ml"],
+        "high_ml": answer["interval_high_ml"],
+        "low_confidence": answer.get("low_confidence", False),
+        "views_disagree": any(w.startswith("views-disagree") for w in answer.get("warnings", [])),
         "ms": elapsed,
     }
 
@@ -78,6 +109,8 @@ def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: in
             reset.raise_for_status()
             shot = gw.get("/camera", params={"target": name})
             shot.raise_for_status()
+            second = gw.get("/camera", params={"target": name, "view": 2})
+            second.raise_for_status()
             headers = {k.lower(): v for k, v in shot.headers.items()}
             row = {
                 "seed": seed,
@@ -86,6 +119,7 @@ def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: in
                 "true_ml": volume,
                 "fraction": fraction,
                 "geometry": estimate(vi, shot.content, headers, vessel, True),
+                "two_views": estimate_two_views(vi, [shot, second], vessel),
                 "sde_lve": estimate(vi, shot.content, headers, vessel, False),
             }
             rows.append(row)
@@ -93,7 +127,8 @@ def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: in
             print(
                 f"seed {seed} {vessel:18s} true {volume:7.1f}  geometry {g.get('volume_ml', float('nan')):7.1f} "
                 f"[{g.get('low_ml', float('nan')):6.1f}, {g.get('high_ml', float('nan')):6.1f}] "
-                f"{g['ms']:5.0f} ms   sde_lve {row['sde_lve'].get('volume_ml', float('nan')):7.1f}",
+                f"{g['ms']:5.0f} ms   two views {row['two_views'].get('volume_ml', float('nan')):7.1f}   "
+                f"sde_lve {row['sde_lve'].get('volume_ml', float('nan')):7.1f}",
                 flush=True,
             )
     return rows
@@ -102,7 +137,9 @@ def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: in
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--levels", type=int, default=10)
-    parser.add_argument("--seeds", type=int, default=3, help="gateway seeds 0, 1, ...: scenes the views are rendered in")
+    parser.add_argument(
+        "--seeds", type=int, default=5, help="gateway seeds 0, 1, ...: each is one scene per container (its bench, lamp, glass)"
+    )
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     started_on = machine()
@@ -133,13 +170,15 @@ def main(argv: list[str] | None = None) -> int:
         "seeds": args.seeds,
         "rows": rows,
         "summary": {
-            vessel: {m: summary([r for r in rows if r["vessel"] == vessel], m) for m in ("geometry", "sde_lve")}
-            for vessel in OBJECTS.values()
+            vessel: {m: summary([r for r in rows if r["vessel"] == vessel], m) for m in METHODS} for vessel in OBJECTS.values()
         },
     }
-    result["summary"]["all"] = {m: summary(rows, m) for m in ("geometry", "sde_lve")}
-    result["geometry_by_seed"] = {
-        vessel: [summary([r for r in rows if (r["vessel"], r["seed"]) == (vessel, s)], "geometry") for s in range(args.seeds)]
+    result["summary"]["all"] = {m: summary(rows, m) for m in METHODS}
+    result["by_seed"] = {
+        vessel: {
+            method: [summary([r for r in rows if (r["vessel"], r["seed"]) == (vessel, s)], method) for s in range(args.seeds)]
+            for method in ("geometry", "two_views")
+        }
         for vessel in OBJECTS.values()
     }
     title = "The twin's camera through the vision service"
@@ -157,12 +196,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {vessel} | {method} | {s['answered']}/{s['n']} | {fmt(s['mape_pct'], '{:.2f}')} | "
                 f"{fmt(s['worst_error_ml'], '{:.1f}')} | {fmt(s['coverage_90'], '{:.2f}')} | {s['p50_ms']:.0f} |"
             )
-    lines += ["", "The geometry method scene by scene (MAPE % / worst error mL):", ""]
-    lines += ["| container | " + " | ".join(f"seed {seed}" for seed in range(args.seeds)) + " |"]
-    lines += ["|---|" + "---|" * args.seeds]
-    for vessel, per_seed in result["geometry_by_seed"].items():
-        cells = [f"{s['mape_pct']:.2f} / {s['worst_error_ml']:.1f}" if s["mape_pct"] is not None else "–" for s in per_seed]
-        lines.append(f"| {vessel} | " + " | ".join(cells) + " |")
+    lines += ["", "Scene by scene (MAPE % / worst error mL):", ""]
+    lines += ["| container | method | " + " | ".join(f"seed {seed}" for seed in range(args.seeds)) + " |"]
+    lines += ["|---|---|" + "---|" * args.seeds]
+    for vessel, by_method in result["by_seed"].items():
+        for method, per_seed in by_method.items():
+            cells = [f"{s['mape_pct']:.2f} / {s['worst_error_ml']:.1f}" if s["mape_pct"] is not None else "–" for s in per_seed]
+            lines.append(f"| {vessel} | {method} | " + " | ".join(cells) + " |")
     write_markdown("vision_level_twin", title, lines, started_on=started_on, out=args.out)
     write_json("vision_level_twin", result, started_on=started_on, out=args.out)
     print("\n".join(lines))

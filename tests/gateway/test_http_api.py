@@ -414,6 +414,26 @@ def test_a_second_camera_view_sees_the_container_from_another_side(client: TestC
     assert "view" in bad.text
 
 
+def test_the_fixed_camera_sees_each_container_in_the_same_scene_whatever_its_fill(client: TestClient) -> None:
+    """The bench, lamp and glass are the object's, not the photo's: between two fills only the liquid changes."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    def far_corner(name: str, fill_ml: float) -> np.ndarray:
+        assert client.post("/reset", json={"liquid_ml": {name: fill_ml}}).status_code == 200
+        shot = client.get("/camera", params={"target": name})
+        assert shot.status_code == 200 and float(shot.headers["x-true-volume-ml"]) == fill_ml
+        # The table's far corner, well away from the container in the middle of the picture.
+        return np.asarray(Image.open(io.BytesIO(shot.content)), dtype=np.float64)[:80, :80]
+
+    low, high = far_corner("media_bottle", 100.0), far_corner("media_bottle", 400.0)
+    other_bottle = far_corner("wash_bottle", 100.0)
+    assert np.abs(low - high).mean() < 2.0
+    assert np.abs(low - other_bottle).mean() > 10.0
+
+
 def test_the_camera_sends_its_pose_relative_to_the_container_it_shows(client: TestClient) -> None:
     import json
 

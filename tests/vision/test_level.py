@@ -251,3 +251,34 @@ def test_a_calibrated_cell_reads_the_level_without_a_pose_in_the_request(tmp_pat
             "/estimate-volume", files={"image": ("view.png", png(half), "image/png")}, data={"vessel": VESSEL}
         )
         assert problem(wrong, 422)["errors"][0]["field"] == "body.image"
+
+
+def post_views(client: TestClient, views) -> dict:
+    body = {
+        "images_base64": [__import__("base64").b64encode(png(v.rgb)).decode() for v in views],
+        "intrinsics": intrinsics_of(views[0]),
+        "camera_poses": [v.camera_pose.to_list() for v in views],
+        "vessel": VESSEL,
+    }
+    reply = client.post("/estimate-volume", json=body)
+    assert reply.status_code == 200, reply.text[:400]
+    return dict(reply.json())
+
+
+def test_views_that_disagree_are_flagged_and_their_interval_spans_both(client, view):
+    """Two views of one container whose intervals do not overlap: one of them is wrong, and the answer says so."""
+    rim = get_container(VESSEL).rim_height_m
+    other = render_container_view(
+        VESSEL, 150.0, seed=11, distance_m=0.3, elevation_deg=45.0, width=320, height=240, spp=4, look_at=(0.0, 0.0, 0.5 * rim)
+    )
+    body = post_views(client, [view, other])
+    first, second = body["images"]
+    assert first["interval_low_ml"] > second["interval_high_ml"]  # 400 mL and 150 mL, read apart
+    assert body["low_confidence"] and any(w.startswith("views-disagree") for w in body["warnings"])
+    assert body["interval_low_ml"] == second["interval_low_ml"] and body["interval_high_ml"] == first["interval_high_ml"]
+    assert body["volume_ml"] == pytest.approx((first["volume_ml"] + second["volume_ml"]) / 2)
+
+    agreeing = post_views(client, [view, view])
+    assert not agreeing["warnings"] and not agreeing["low_confidence"]
+    assert agreeing["interval_low_ml"] == pytest.approx(agreeing["images"][0]["interval_low_ml"])
+    assert agreeing["interval_high_ml"] == pytest.approx(agreeing["images"][0]["interval_high_ml"])

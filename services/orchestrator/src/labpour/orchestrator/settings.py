@@ -36,7 +36,10 @@ class OrchestratorSettings(ServiceSettings):
     execution_poll_s: float = Field(0.05, gt=0, description="How often an execution in flight is polled.")
     execution_timeout_s: float = Field(600.0, gt=0, description="Wall-clock limit for one gateway execution.")
     min_volume_confidence: float = Field(
-        0.5, ge=0, le=1, description="Below this a volume estimate is repeated from a second view; two low → operator."
+        0.5,
+        ge=0,
+        le=1,
+        description="Below this vessel confidence (the lower of the views') a volume estimate goes to the operator.",
     )
     entered_volume_sd_fraction: float = Field(
         0.02,

@@ -85,11 +85,24 @@ from labpour.orchestrator.workflows import (
 )
 
 log = logging.getLogger("labpour.orchestrator.steps")
+# The paper averaged two views; the second sees the container from another side (docs/orchestrator.md).
+CAMERA_VIEWS = (1, 2)
 TERMINAL_EXECUTION = frozenset({"succeeded", "failed", "aborted"})
 
 
 # Problem types a provider answers for a refusal that goes away by itself: the step is retried.
 TRANSIENT_PROBLEM_TYPES = frozenset({IN_FLIGHT_PROBLEM_TYPE})
+
+
+def _unreadable_image(exc: ServiceError, n_images: int) -> int | None:
+    """The index of the image a vision 422 is about (no vessel in it, or its level not readable), if it names one."""
+    if exc.status != 422 or isinstance(exc, ServiceUnavailable):
+        return None
+    problem = exc.problem or {}
+    index = problem.get("image")
+    if index is None and problem.get("images"):
+        index = problem["images"][0].get("index")
+    return index if isinstance(index, int) and 0 <= index < n_images else None
 
 
 def _service_error(exc: ServiceError, what: str) -> StepError:
@@ -549,65 +562,62 @@ class StepHandlers:
 
     @handles(EstimateArgs)
     async def _estimate(self, call: StepCall, a: EstimateArgs) -> StepOutcome:
-        """Camera → vision, fused with the inventory's belief. A low-confidence estimate gets a second
-        view (both averaged, as in the paper); still low, or far from the belief → the operator decides."""
+        """Camera → vision, fused with the inventory's belief. Two views, averaged as in the paper: two views that
+        disagree widen the interval, so one misread view cannot outvote the record. A view vision cannot read is
+        dropped; none readable, too little vessel confidence, or far from the belief → the operator decides."""
         run, idx = call.run, call.idx
         name = self.name_of(run, a.object)
         container = self._item(name).container
         pngs: list[bytes] = []
         images: list[str] = []
-        estimate = None
         intrinsics: dict[str, float] | None = None
         poses: list[list[list[float]]] = []
         twin_truth: float | None = None
-        viewed = 0
-        for view in (1, 2):
+        for view in CAMERA_VIEWS:
             try:
                 shot = await self.gateway.send(gw.camera_view(name, view=view))
             except ServiceError as exc:
                 raise _service_error(exc, "gateway /camera") from exc
             pngs.append(shot.png)
             images.append(self._save_image(run.id, f"{idx:03d}-camera-{view}.png", shot.png))
-            viewed += 1
             intrinsics = shot.intrinsics or intrinsics
             if shot.camera_pose is not None:
                 poses.append(shot.camera_pose)
             # Recorded for the report only (estimate vs truth); never used to decide anything.
             twin_truth = shot.true_volume_ml
+        kept = list(range(len(pngs)))
+        estimate = None
+        while kept:
             try:
-                # One estimate over all views (the service averages them), with the masks for the report.
-                # With the camera's pose for every view the level is read with the vessel's geometry (method geometry).
+                # One estimate over the views (the service averages them), with the masks for the report. With the
+                # camera's pose for every view the level is read with the vessel's geometry (method geometry).
                 estimate = await self.vision.send(
                     vision_api.estimate_volume(
                         EstimateVolumeRequest(
-                            images_base64=[vision_api.encode_image(p) for p in pngs],
+                            images_base64=[vision_api.encode_image(pngs[k]) for k in kept],
                             vessel=container,
                             return_masks=True,
                             intrinsics=CameraIntrinsics(**intrinsics) if intrinsics else None,
-                            camera_poses=poses if len(poses) == len(pngs) else None,
+                            camera_poses=[poses[k] for k in kept] if len(poses) == len(pngs) else None,
                         )
                     )
                 )
-            except ServiceError as exc:
-                if exc.status == 422 and not isinstance(exc, ServiceUnavailable) and view == 1:
-                    # No vessel found in this view: the second view is estimated on its own.
-                    pngs.pop()
-                    images.pop()
-                    if len(poses) > len(pngs):
-                        poses.pop()
-                    continue
-                raise _service_error(exc, "vision /estimate-volume") from exc
-            if self._confident(estimate):
                 break
-        if estimate is None or not self._confident(estimate):
-            found = (
-                f"{estimate.volume_ml:.0f} mL, vessel confidence {estimate.vessel_confidence:.2f}"
-                if estimate
-                else "no vessel found"
+            except ServiceError as exc:
+                unreadable = _unreadable_image(exc, len(kept))
+                if unreadable is None or len(kept) == 1:
+                    raise _service_error(exc, "vision /estimate-volume") from exc
+                # That view shows no vessel or cannot show its level: the others are estimated on their own.
+                del kept[unreadable]
+        assert estimate is not None  # the loop ends with an estimate or raises
+        if not self._confident(estimate):
+            raise StepError(
+                f"volume estimate of {name} not confident after {len(pngs)} views "
+                f"({estimate.volume_ml:.0f} mL, vessel confidence {estimate.vessel_confidence:.2f})"
             )
-            raise StepError(f"volume estimate of {name} not confident after {viewed} views ({found})")
+        images = [images[k] for k in kept]
         views: list[EstimateView] = []
-        for image, per_image in zip(images[-len(estimate.images) :], estimate.images, strict=False):
+        for image, per_image in zip(images, estimate.images, strict=True):
             stem = image.rsplit("/", 1)[1].removesuffix(".png")
             masks = {
                 mask: self._save_image(run.id, f"{stem}-{mask}-mask.png", base64.b64decode(data))

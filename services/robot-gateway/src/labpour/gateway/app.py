@@ -355,7 +355,9 @@ async def camera(
     mount = model.data["camera"]
     distance = min(max(float(mount["distance_m"]), 0.05), 0.6)
     elevation = float(mount["elevation_deg"])
-    seed = (gw.settings.seed * 7919 + sum(map(ord, name)) * 131 + int(round(volume * 10))) % (2**31)
+    # A fixed camera sees the same bench, lamp and vessel every time: the scene is the object's, drawn once from
+    # the twin's seed; between photos only the fill changes.
+    seed = (gw.settings.seed * 7919 + sum(map(ord, name)) * 131) % (2**31)
     from labpour.render import render_container_view
 
     # The camera is fixed on its post, aimed at the middle of the container in front of it; the container stands

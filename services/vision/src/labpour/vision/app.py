@@ -44,6 +44,7 @@ from labpour.core.problems import ProblemError
 from labpour.vision import __version__
 from labpour.vision.cells import analyse_cells
 from labpour.vision.settings import VisionSettings
+from labpour.vision.views import CombinedReading, ViewReading, combine_views
 
 if TYPE_CHECKING:
     from labpour.core.containers import Container
@@ -340,10 +341,13 @@ def build_router() -> APIRouter:
                 )
             )
         metrics.labels(outcome="ok").inc()
+        combined = _combined(results)
         return EstimateVolumeResponse(
-            volume_ml=float(np.mean([r.volume_ml for r in results])),
-            interval_low_ml=float(np.mean([r.interval_low_ml for r in results])),
-            interval_high_ml=float(np.mean([r.interval_high_ml for r in results])),
+            volume_ml=combined.volume_ml,
+            interval_low_ml=combined.low_ml,
+            interval_high_ml=combined.high_ml,
+            low_confidence=combined.views_disagree,
+            warnings=list(combined.warnings),
             vessel_found=True,
             vessel_confidence=float(min(r.vessel_confidence for r in results)),
             method="sde_lve",
@@ -500,15 +504,17 @@ async def _estimate_geometry(
                 )
             )
     request.app.state.volume_counter.labels(outcome="ok").inc()
+    combined = _combined(results)
     return EstimateVolumeResponse(
-        volume_ml=float(np.mean([r.volume_ml for r in results])),
-        interval_low_ml=float(np.mean([r.interval_low_ml for r in results])),
-        interval_high_ml=float(np.mean([r.interval_high_ml for r in results])),
+        volume_ml=combined.volume_ml,
+        interval_low_ml=combined.low_ml,
+        interval_high_ml=combined.high_ml,
         vessel_found=True,
         vessel_confidence=float(min(r.vessel_confidence for r in results)),
         method="geometry",
         model_variant="level",
-        low_confidence=any(r.low_confidence for r in results),
+        low_confidence=combined.views_disagree or any(r.low_confidence for r in results),
+        warnings=list(combined.warnings),
         vessel=body.vessel,
         vessel_volume_ml=body.vessel_volume_ml,
         model_version=level.version,
@@ -516,6 +522,10 @@ async def _estimate_geometry(
         images=results,
         total_ms=(time.perf_counter() - started) * 1000,
     )
+
+
+def _combined(results: list[ImageVolume]) -> CombinedReading:
+    return combine_views([ViewReading(r.volume_ml, r.interval_low_ml, r.interval_high_ml) for r in results])
 
 
 def _check_intrinsics(intrinsics: CameraIntrinsics, images: list[tuple[np.ndarray, float]]) -> None:

@@ -128,7 +128,13 @@ class EstimateVolumeResponse(WireModel):
     )
     low_confidence: bool = Field(
         default=False,
-        description="Some image's reading is flagged (see the images' `warnings`); do not trust it without a second source.",
+        description="Some image's reading is flagged (see the images' `warnings`), or the views disagree (`warnings`): "
+        "do not trust it without a second source.",
+    )
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="About the views together: `views-disagree` when their intervals do not overlap (the interval "
+        "then spans them all).",
     )
     vessel: str | None = None
     vessel_volume_ml: float | None = None
