@@ -5,19 +5,24 @@ The orchestrator runs as its own process (uvicorn, like in the stack) on a fresh
 cell entered by hand and a queue of runs whose engine is off, so only the API is measured; the
 polled runs are change media (53 steps). The three targets take turns, ``--rounds`` times
 ``--seconds`` each, so a change in the shared machine's load falls on all three alike. The load
-generator is a bare HTTP/1.1 keep-alive client (one connection per client, on 127.0.0.1), so that
-the figures are the server's more than the client library's. ``--source DIR`` serves another
+generator (``--load``) is wrk where it is installed (Debian's ``wrk``: C, one thread, one keep-alive
+connection per client, on 127.0.0.1), else a bare asyncio HTTP/1.1 keep-alive client in this process.
+On two cores the Python client saturates near 600 requests/s, far below the server, so its ratios say
+more about the client than about the server; the results file names the generator. ``--source DIR`` serves another
 checkout's orchestrator (e.g. an older commit, unpacked with ``git archive``) for a before/after.
 Figures go to bench/results/orchestrator-get-run.md (``--label`` names another file).
 
-Usage: ``python -m bench.orchestrator.bench_get_run_latency [--clients 20,100] [--seconds 5] [--rounds 3]``
+Usage: ``python -m bench.orchestrator.bench_get_run_latency [--clients 20,100] [--seconds 5] [--rounds 3] [--load wrk|python]``
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
+import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -35,6 +40,10 @@ from labpour.core.testing import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 TARGETS = ("/health", "GET /runs/{id}", "GET /runs/{id} + If-None-Match")
+LOADS = {
+    "wrk": "wrk (one thread, one keep-alive connection per client)",
+    "python": "this process's asyncio client (one keep-alive connection per client)",
+}
 
 
 def start_orchestrator(state_dir: str, source: Path | None = None) -> tuple[subprocess.Popen[bytes], str]:
@@ -191,6 +200,94 @@ async def measure(port: int, run_ids: list[str], clients: int, seconds: float, r
     return tallies
 
 
+# wrk cycles through the requests (path and headers) as the Python client does, and prints its totals.
+WRK_SCRIPT = r"""
+requests = {%s}
+i = 0
+request = function()
+  i = i + 1
+  local r = requests[(i %% #requests) + 1]
+  return wrk.format("GET", r[1], r[2])
+end
+done = function(summary, latency, _)
+  local e = summary.errors
+  io.write(string.format("RESULT %%d %%d %%d %%d %%.1f %%.1f %%.1f\n", summary.requests, summary.duration,
+    e.connect + e.read + e.write + e.timeout + e.status, summary.bytes,
+    latency:percentile(50), latency:percentile(99), latency.max))
+end
+"""
+WRK_RESULT = re.compile(r"RESULT (\d+) (\d+) (\d+) (\d+) ([\d.]+) ([\d.]+) ([\d.]+)")
+
+
+@dataclass
+class WrkTally:
+    """wrk's totals over the rounds: requests, seconds, errors (socket errors and statuses outside 2xx–3xx),
+    bytes; each round's latency percentiles (p50: their median; p99 and max: the worst round's)."""
+
+    requests: int = 0
+    seconds: float = 0.0
+    errors: int = 0
+    received: int = 0
+    p50_ms: list[float] = field(default_factory=list)
+    p99_ms: list[float] = field(default_factory=list)
+    max_ms: list[float] = field(default_factory=list)
+    body_bytes: int = 0
+
+    def line(self, name: str) -> str:
+        return (
+            f"| {name} | {self.requests} | {self.rate:.0f} | {statistics.median(self.p50_ms):.1f} | "
+            f"{max(self.p99_ms):.1f} | {max(self.max_ms):.1f} | {self.errors} | {self.received / max(self.requests, 1):.0f} |"
+        )
+
+    @property
+    def rate(self) -> float:
+        return self.requests / self.seconds
+
+
+def lua_string(text: str) -> str:
+    return json.dumps(text)  # a JSON string of ASCII text is a Lua string literal
+
+
+def wrk_round(url: str, requests: list[tuple[str, str]], clients: int, seconds: float, tally: WrkTally, folder: Path) -> None:
+    """One turn of wrk on ``requests`` (path, header lines as the Python client sends them)."""
+    entries = []
+    for path, headers in requests:
+        pairs = (line.partition(":") for line in headers.split("\r\n") if line)
+        fields = ", ".join(f"[{lua_string(k.strip())}] = {lua_string(v.strip())}" for k, _, v in pairs)
+        entries.append(f"{{{lua_string(path)}, {{{fields}}}}}")
+    script = folder / "requests.lua"
+    script.write_text(WRK_SCRIPT % ", ".join(entries))
+    command = ["wrk", "-t1", f"-c{clients}", f"-d{seconds:g}s", "-s", str(script), url]
+    out = subprocess.run(command, capture_output=True, text=True, check=True).stdout
+    found = WRK_RESULT.search(out)
+    if found is None:
+        raise SystemExit(f"wrk printed no totals: {out[-500:]}")
+    done, duration_us, errors, received = (int(found.group(k)) for k in range(1, 5))
+    tally.requests += done
+    tally.seconds += duration_us / 1e6
+    tally.errors += errors
+    tally.received += received
+    tally.p50_ms.append(float(found.group(5)) / 1000)
+    tally.p99_ms.append(float(found.group(6)) / 1000)
+    tally.max_ms.append(float(found.group(7)) / 1000)
+
+
+def measure_with_wrk(url: str, run_ids: list[str], clients: int, seconds: float, rounds: int) -> dict[str, WrkTally]:
+    tags = {r: httpx.get(f"{url}/runs/{r}").headers.get("etag") for r in run_ids}
+    plans = {
+        TARGETS[0]: [("/health", "")],
+        TARGETS[1]: [(f"/runs/{r}", "") for r in run_ids],
+        TARGETS[2]: [(f"/runs/{r}", f"If-None-Match: {tags[r]}\r\n" if tags[r] else "") for r in run_ids],
+    }
+    tallies = {name: WrkTally() for name in TARGETS}
+    with tempfile.TemporaryDirectory() as folder:
+        for _ in range(rounds):
+            for name, requests in plans.items():
+                wrk_round(url, requests, clients, seconds, tallies[name], Path(folder))
+    tallies[TARGETS[1]].body_bytes = len(httpx.get(f"{url}/runs/{run_ids[0]}").content)
+    return tallies
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clients", default="20,100", help="client counts, comma-separated (at most 200)")
@@ -200,12 +297,18 @@ def main() -> None:
     parser.add_argument("--source", type=Path, help="serve the orchestrator of this checkout instead")
     parser.add_argument("--source-commit", default="", help="the commit --source was taken from, for the results")
     parser.add_argument("--label", default="orchestrator-get-run", help="name of the results file")
+    parser.add_argument(
+        "--load",
+        choices=tuple(LOADS),
+        default="wrk" if shutil.which("wrk") else "python",
+        help="load generator (default: wrk where it is installed)",
+    )
     args = parser.parse_args()
     counts = [int(c) for c in args.clients.split(",")]
     if max(counts) > 200 or args.seconds > 60 or args.rounds > 10:
         raise SystemExit("bounded: at most 200 clients, 60 s a turn, 10 rounds")
     started_on = machine()
-    results: dict[int, dict[str, Tally]] = {}
+    results: dict[int, dict[str, Tally | WrkTally]] = {}
     with tempfile.TemporaryDirectory() as state_dir:
         proc, url = start_orchestrator(state_dir, args.source)
         port = int(url.rsplit(":", 1)[1])
@@ -213,7 +316,10 @@ def main() -> None:
             ids = stock(url, args.runs)
             asyncio.run(measure(port, ids, 10, 0.5, 1))  # warm-up
             for clients in counts:
-                results[clients] = asyncio.run(measure(port, ids, clients, args.seconds, args.rounds))
+                if args.load == "wrk":
+                    results[clients] = dict(measure_with_wrk(url, ids, clients, args.seconds, args.rounds))
+                else:
+                    results[clients] = dict(asyncio.run(measure(port, ids, clients, args.seconds, args.rounds)))
         finally:
             proc.terminate()
             proc.wait(10)
@@ -221,7 +327,7 @@ def main() -> None:
     lines = [
         f"Orchestrator from {source_name(args)}; {args.runs} runs queued (engine off), "
         f"{len(ids)} change-media runs polled, a view of {size} bytes; the three targets in turn, "
-        f"{args.rounds} × {args.seconds:g} s each.",
+        f"{args.rounds} × {args.seconds:g} s each; load from {LOADS[args.load]}.",
         "",
     ]
     for clients, tallies in results.items():
