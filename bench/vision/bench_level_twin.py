@@ -4,12 +4,13 @@ For the media bottle (Gibco_500mL) and a flask (Cell_Flask_160mL), ten fills fro
 container's capacity, in the scenes of ``--seeds`` gateway seeds (a seed draws each object's scene once: its
 bench, lamp, glass and liquid tint, as a fixed camera sees the same bench every time, so a seed's ten fills share
 one scene and the seeds are the sample of cells): ``POST /reset {"liquid_ml": {...}}`` on the gateway,
-``GET /camera`` (the cell's fixed camera, views 1 and 2), then ``POST /estimate-volume`` on the vision service
-with the image, the intrinsics and the camera pose from the reply's headers (method geometry), for view 1
-alone and for both views together as the orchestrator sends them. Side by side, view 1 without the pose (the
-paper's SDE + LVE with the vessel volume). Both services run on loopback ports, as deployed.
+``GET /camera`` (the cell's fixed camera, views 1 to ``--views``: the container's sides), then
+``POST /estimate-volume`` on the vision service with the image, the intrinsics and the camera pose from the
+reply's headers (method geometry), for view 1 alone and for all the views together as the orchestrator sends
+them (method ``views``: their median). Side by side, view 1 without the pose (the paper's SDE + LVE with the
+vessel volume). Both services run on loopback ports, as deployed.
 
-``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 5]`` prints a table and writes
+``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 5] [--views 4]`` prints a table and writes
 ``bench/results/vision_level_twin.{md,json}`` (date, commit, machine).
 """
 
@@ -32,8 +33,8 @@ from labpour.core.provenance import machine
 from labpour.core.testing import serve_app
 
 OBJECTS = {"media_bottle": "Gibco_500mL", "flask_2": "Cell_Flask_160mL"}
-# geometry: view 1 with its pose; two_views: views 1 and 2 together, as the orchestrator asks; sde_lve: view 1, no pose.
-METHODS = ("geometry", "two_views", "sde_lve")
+# geometry: view 1 with its pose; views: views 1 to --views together, as the orchestrator asks; sde_lve: view 1, no pose.
+METHODS = ("geometry", "views", "sde_lve")
 
 
 def estimate(vision: httpx.Client, png: bytes, headers: dict[str, str], vessel: str, with_pose: bool) -> dict[str, Any]:
@@ -57,8 +58,8 @@ def estimate(vision: httpx.Client, png: bytes, headers: dict[str, str], vessel: 
     }
 
 
-def estimate_two_views(vision: httpx.Client, shots: list[httpx.Response], vessel: str) -> dict[str, Any]:
-    """Both views in one request, with each view's pose, as the orchestrator sends them (JSON)."""
+def estimate_views(vision: httpx.Client, shots: list[httpx.Response], vessel: str) -> dict[str, Any]:
+    """The views in one request, with each view's pose, as the orchestrator sends them (JSON)."""
     fx, fy, cx, cy = (float(v) for v in shots[0].headers["x-intrinsics"].split(","))
     body = {
         "images_base64": [base64.b64encode(shot.content).decode() for shot in shots],
@@ -79,6 +80,7 @@ def estimate_two_views(vision: httpx.Client, shots: list[httpx.Response], vessel
         "high_ml": answer["interval_high_ml"],
         "low_confidence": answer.get("low_confidence", False),
         "views_disagree": any(w.startswith("views-disagree") for w in answer.get("warnings", [])),
+        "per_view_ml": [image["volume_ml"] for image in answer["images"]],
         "ms": elapsed,
     }
 
@@ -98,7 +100,7 @@ def summary(rows: list[dict[str, Any]], key: str) -> dict[str, Any]:
     }
 
 
-def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: int) -> list[dict[str, Any]]:
+def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: int, views: int) -> list[dict[str, Any]]:
     rows = []
     for name, vessel in OBJECTS.items():
         capacity = get_container(vessel).capacity_ml
@@ -109,8 +111,9 @@ def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: in
             reset.raise_for_status()
             shot = gw.get("/camera", params={"target": name})
             shot.raise_for_status()
-            second = gw.get("/camera", params={"target": name, "view": 2})
-            second.raise_for_status()
+            others = [gw.get("/camera", params={"target": name, "view": view}) for view in range(2, views + 1)]
+            for other in others:
+                other.raise_for_status()
             headers = {k.lower(): v for k, v in shot.headers.items()}
             row = {
                 "seed": seed,
@@ -119,7 +122,7 @@ def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: in
                 "true_ml": volume,
                 "fraction": fraction,
                 "geometry": estimate(vi, shot.content, headers, vessel, True),
-                "two_views": estimate_two_views(vi, [shot, second], vessel),
+                "views": estimate_views(vi, [shot, *others], vessel),
                 "sde_lve": estimate(vi, shot.content, headers, vessel, False),
             }
             rows.append(row)
@@ -127,7 +130,7 @@ def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: in
             print(
                 f"seed {seed} {vessel:18s} true {volume:7.1f}  geometry {g.get('volume_ml', float('nan')):7.1f} "
                 f"[{g.get('low_ml', float('nan')):6.1f}, {g.get('high_ml', float('nan')):6.1f}] "
-                f"{g['ms']:5.0f} ms   two views {row['two_views'].get('volume_ml', float('nan')):7.1f}   "
+                f"{g['ms']:5.0f} ms   {views} views {row['views'].get('volume_ml', float('nan')):7.1f}   "
                 f"sde_lve {row['sde_lve'].get('volume_ml', float('nan')):7.1f}",
                 flush=True,
             )
@@ -140,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--seeds", type=int, default=5, help="gateway seeds 0, 1, ...: each is one scene per container (its bench, lamp, glass)"
     )
+    parser.add_argument("--views", type=int, default=4, choices=range(1, 5), help="views per fill sent together (1-4)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     started_on = machine()
@@ -164,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
                 httpx.Client(base_url=gateway_url, timeout=120) as gw,
                 httpx.Client(base_url=vision_url, timeout=120) as vi,
             ):
-                rows += views_of_one_scene(gw, vi, seed, args.levels)
+                rows += views_of_one_scene(gw, vi, seed, args.levels, args.views)
     result: dict[str, Any] = {
         "levels": args.levels,
         "seeds": args.seeds,
@@ -177,14 +181,15 @@ def main(argv: list[str] | None = None) -> int:
     result["by_seed"] = {
         vessel: {
             method: [summary([r for r in rows if (r["vessel"], r["seed"]) == (vessel, s)], method) for s in range(args.seeds)]
-            for method in ("geometry", "two_views")
+            for method in ("geometry", "views")
         }
         for vessel in OBJECTS.values()
     }
     title = "The twin's camera through the vision service"
     lines = [
         f"{args.levels} fills from 5 % to 95 % of capacity per container in each of {args.seeds} gateway seeds' scenes "
-        f"(`python -m bench.vision.bench_level_twin --levels {args.levels} --seeds {args.seeds}`).",
+        f"(`python -m bench.vision.bench_level_twin --levels {args.levels} --seeds {args.seeds} --views {args.views}`); "
+        f"method `views`: views 1 to {args.views} in one request, as the orchestrator sends them.",
         "",
         "| container | method | answered | MAPE % | worst error mL | 90 % interval coverage | p50 ms over HTTP |",
         "|---|---|---|---|---|---|---|",

@@ -282,3 +282,19 @@ def test_views_that_disagree_are_flagged_and_their_interval_spans_both(client, v
     assert not agreeing["warnings"] and not agreeing["low_confidence"]
     assert agreeing["interval_low_ml"] == pytest.approx(agreeing["images"][0]["interval_low_ml"])
     assert agreeing["interval_high_ml"] == pytest.approx(agreeing["images"][0]["interval_high_ml"])
+
+
+def test_three_views_answer_their_median_and_leave_the_outlier_out_of_the_interval(client, view):
+    """One misread view of three cannot move the answer: the median stays with the two that agree."""
+    rim = get_container(VESSEL).rim_height_m
+    other = render_container_view(
+        VESSEL, 150.0, seed=11, distance_m=0.3, elevation_deg=45.0, width=320, height=240, spp=4, look_at=(0.0, 0.0, 0.5 * rim)
+    )
+    body = post_views(client, [view, view, other])
+    first, _, outlier = body["images"]
+    assert body["volume_ml"] == pytest.approx(first["volume_ml"])
+    assert not body["low_confidence"]
+    assert body["interval_low_ml"] == pytest.approx(first["interval_low_ml"])
+    assert body["interval_high_ml"] == pytest.approx(first["interval_high_ml"])
+    assert any(w.startswith("views-outlying") and "view 3" in w for w in body["warnings"])
+    assert outlier["interval_high_ml"] < body["interval_low_ml"]

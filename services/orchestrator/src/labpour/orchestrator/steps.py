@@ -85,8 +85,9 @@ from labpour.orchestrator.workflows import (
 )
 
 log = logging.getLogger("labpour.orchestrator.steps")
-# The paper averaged two views; the second sees the container from another side (docs/orchestrator.md).
-CAMERA_VIEWS = (1, 2)
+# Four sides of the container (docs/orchestrator.md): vision answers their median, which one misread view cannot
+# move far (the paper averaged two views).
+CAMERA_VIEWS = (1, 2, 3, 4)
 TERMINAL_EXECUTION = frozenset({"succeeded", "failed", "aborted"})
 
 
@@ -562,9 +563,10 @@ class StepHandlers:
 
     @handles(EstimateArgs)
     async def _estimate(self, call: StepCall, a: EstimateArgs) -> StepOutcome:
-        """Camera → vision, fused with the inventory's belief. Two views, averaged as in the paper: two views that
-        disagree widen the interval, so one misread view cannot outvote the record. A view vision cannot read is
-        dropped; none readable, too little vessel confidence, or far from the belief → the operator decides."""
+        """Camera → vision, fused with the inventory's belief. Every view in ``CAMERA_VIEWS`` in one request: vision
+        answers their median, and views that disagree widen the interval, so one misread view cannot outvote the
+        record. A view vision cannot read is dropped; none readable, too little vessel confidence, or far from the
+        belief → the operator decides."""
         run, idx = call.run, call.idx
         name = self.name_of(run, a.object)
         container = self._item(name).container

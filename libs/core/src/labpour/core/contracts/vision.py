@@ -111,7 +111,10 @@ class ImageVolume(WireModel):
 
 
 class EstimateVolumeResponse(WireModel):
-    volume_ml: float = Field(description="Mean of the images' estimates (the paper averaged two views).")
+    volume_ml: float = Field(
+        description="The images' estimates together: the mean of one or two (the paper averaged two views), the median "
+        "of three or more."
+    )
     interval_low_ml: float
     interval_high_ml: float
     interval_confidence: float = Field(default=0.9, description="Nominal coverage of the interval (held-out calibration).")
@@ -133,8 +136,9 @@ class EstimateVolumeResponse(WireModel):
     )
     warnings: list[str] = Field(
         default_factory=list,
-        description="About the views together: `views-disagree` when their intervals do not overlap (the interval "
-        "then spans them all).",
+        description="About the views together: `views-disagree` when two views' intervals do not overlap, or fewer "
+        "than half of three or more hold their median (the interval then spans them all); `views-outlying` names "
+        "the views left out of the interval because theirs does not hold the median.",
     )
     vessel: str | None = None
     vessel_volume_ml: float | None = None
