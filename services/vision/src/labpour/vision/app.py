@@ -443,6 +443,7 @@ async def _estimate_geometry(
     container = _known_vessels()[body.vessel]
     field_name = "body.camera_pose" if body.camera_pose is not None else "body.camera_poses"
     results: list[ImageVolume] = []
+    readings: list[ViewReading] = []
     async with request.app.state.inference_lock:
         for i, ((rgb, decode_ms), matrix) in enumerate(zip(images, poses, strict=True)):
             height, width = rgb.shape[:2]
@@ -479,6 +480,7 @@ async def _estimate_geometry(
                 level_ms=est.timings_ms["total_ms"],
                 total_ms=decode_ms + seg.timings_ms["preprocess_ms"] + seg.timings_ms["sde_ms"] + est.timings_ms["total_ms"],
             )
+            readings.append(ViewReading(est.volume_ml, est.interval_ml[0], est.interval_ml[1], est.empty_or_full))
             results.append(
                 ImageVolume(
                     index=i,
@@ -504,7 +506,7 @@ async def _estimate_geometry(
                 )
             )
     request.app.state.volume_counter.labels(outcome="ok").inc()
-    combined = _combined(results)
+    combined = combine_views(readings)
     return EstimateVolumeResponse(
         volume_ml=combined.volume_ml,
         interval_low_ml=combined.low_ml,

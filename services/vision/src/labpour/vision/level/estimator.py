@@ -33,10 +33,6 @@ from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_
 
 MAX_ELEVATION_DEG = 75.0
 TRAINED_ELEVATION_DEG = (30.0, 70.0)
-# A reading in the bottom rows of the strip (about the lowest sixth of the height): on held-out renders the reader
-# reads such low fills too high, often twice the volume, with a narrow interval (bench/results/vision_accuracy.md,
-# by fill). Such a reading is flagged and its interval reaches down to the empty vessel.
-NEAR_FLOOR_ROWS = 20
 # Gradient on the projected outline over that in the bands just inside and outside it (chosen on held-out renders of
 # right and wrong vessel names; CHANGELOG).
 MIN_OUTLINE_CONTRAST = 1.2
@@ -65,6 +61,7 @@ class LevelEstimate:
     elevation_deg: float
     low_confidence: bool
     warnings: list[str] = field(default_factory=list)
+    empty_or_full: bool = False  # the wall shows no line: the interval spans the empty to the full vessel
     silhouette_iou: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
@@ -228,7 +225,14 @@ class LevelEstimator:
             )
         if reading.ambiguous:
             warnings.append(f"the liquid line is ambiguous: its 90 % interval spans {low:.0f}–{high:.0f} mL")
-        if reading.row < NEAR_FLOOR_ROWS:
+        if reading.empty_or_full:
+            low, high = 0.0, float(container.interior_volume_ml(container.fill_line_height_m))
+            warnings.append(
+                f"the wall shows no clear liquid line: read near the floor ({volume:.0f} mL), but the vessel may be "
+                f"full ({reading.near_top_mass * 100:.1f} % of the reader's probability on its top rows): the interval "
+                "spans the empty to the full vessel"
+            )
+        elif reading.near_floor:
             low = 0.0
             warnings.append(
                 f"the liquid line is read near the floor ({volume:.0f} mL), where the level reader reads low fills too "
@@ -241,6 +245,7 @@ class LevelEstimator:
             elevation_deg=elevation,
             low_confidence=bool(warnings),
             warnings=warnings,
+            empty_or_full=reading.empty_or_full,
             silhouette_iou=iou,
             timings_ms={
                 "check_ms": (t1 - t0) * 1e3,

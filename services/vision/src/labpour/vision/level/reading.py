@@ -12,6 +12,16 @@ from labpour.vision.level.strips import ROWS, row_to_height
 WINDOW_ROWS = 4  # either side of the most likely row: the estimate ignores far-off secondary peaks
 COVERAGE = 0.9
 AMBIGUOUS_INTERVAL_ROWS = 40.0  # a 90 % interval wider than this (about a third of the height) is flagged
+# A reading in the bottom rows of the strip (about the lowest sixth of the height): on held-out renders the reader
+# reads such low fills too high, often twice the volume, with a narrow interval (bench/results/vision_accuracy.md,
+# by fill).
+NEAR_FLOOR_ROWS = 20
+# A wall that shows no line looks alike whether the vessel is empty or full to its shoulder: the reader then puts
+# its mode near the floor and some probability on the top rows. On the twin camera's views (gateway seeds other
+# than the benchmark's), true low fills read near the floor kept under 1e-4 of the mass on the top rows, and full
+# flasks read as empty kept 4e-3 to 0.5.
+NEAR_TOP_ROWS = 28
+EMPTY_OR_FULL_MASS = 1e-3
 
 
 @dataclass(frozen=True)
@@ -19,10 +29,20 @@ class LevelReading:
     row: float  # continuous row of the liquid line: the distribution's mean near its mode
     interval_rows: tuple[float, float]  # central 90 % of the calibrated distribution
     peak_probability: float  # calibrated mass within WINDOW_ROWS of the mode
+    near_top_mass: float = 0.0  # calibrated mass on the top NEAR_TOP_ROWS rows
 
     @property
     def ambiguous(self) -> bool:
         return self.interval_rows[1] - self.interval_rows[0] > AMBIGUOUS_INTERVAL_ROWS
+
+    @property
+    def near_floor(self) -> bool:
+        return self.row < NEAR_FLOOR_ROWS
+
+    @property
+    def empty_or_full(self) -> bool:
+        """Read near the floor while the top rows keep enough probability for a full vessel."""
+        return self.near_floor and self.near_top_mass >= EMPTY_OR_FULL_MASS
 
 
 def _softmax(logits: np.ndarray, temperature: float) -> np.ndarray:
@@ -51,7 +71,12 @@ def read_rows(logits: np.ndarray, temperature: float = 1.0) -> LevelReading:
     mean = float((rows * w).sum() / mass)
     tail = (1.0 - COVERAGE) / 2.0
     low, high = _quantile_row(p, tail), _quantile_row(p, 1.0 - tail)
-    return LevelReading(row=mean, interval_rows=(min(low, mean), max(high, mean)), peak_probability=mass)
+    return LevelReading(
+        row=mean,
+        interval_rows=(min(low, mean), max(high, mean)),
+        peak_probability=mass,
+        near_top_mass=float(p[ROWS - NEAR_TOP_ROWS :].sum()),
+    )
 
 
 @dataclass(frozen=True)
