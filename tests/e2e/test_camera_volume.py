@@ -15,6 +15,7 @@ from labpour.core.containers import get_container
 from labpour.core.contracts.vision import CameraIntrinsics, EstimateVolumeRequest
 from labpour.core.problems import PROBLEM_MEDIA_TYPE
 from labpour.core.testing import serve_app
+from labpour.orchestrator.steps import CAMERA_VIEWS
 
 from .conftest import TERMINAL, Cell, orchestrator_restarted_with
 from .test_workflow_change_media import PARAMETERS
@@ -23,20 +24,21 @@ VISION_URL_SETTING = "LABPOUR_ORCHESTRATOR_VISION_URL"
 
 
 def camera_estimate(cell: Cell, target: str) -> tuple[float, object]:
+    """The target's four views from the cell's camera, read together by vision as the orchestrator asks."""
     with SyncClient(cell.stack.config.url("robot-gateway")) as gateway, SyncClient(cell.stack.config.url("vision")) as vision:
-        shot = gateway.send(gw.camera_view(target))
-        assert shot.camera_pose is not None and shot.intrinsics is not None
+        shots = [gateway.send(gw.camera_view(target, view=view)) for view in CAMERA_VIEWS]
+        assert all(shot.camera_pose is not None and shot.intrinsics is not None for shot in shots)
         estimate = vision.send(
             vision_api.estimate_volume(
                 EstimateVolumeRequest(
-                    images_base64=[vision_api.encode_image(shot.png)],
-                    vessel=shot.container,
-                    intrinsics=CameraIntrinsics(**shot.intrinsics),
-                    camera_pose=shot.camera_pose,
+                    images_base64=[vision_api.encode_image(shot.png) for shot in shots],
+                    vessel=shots[0].container,
+                    intrinsics=CameraIntrinsics(**shots[0].intrinsics),
+                    camera_poses=[shot.camera_pose for shot in shots],
                 )
             )
         )
-    return float(shot.true_volume_ml or 0.0), estimate
+    return float(shots[0].true_volume_ml or 0.0), estimate
 
 
 def test_the_camera_tells_the_media_bottle_at_two_fills_apart(cell: Cell) -> None:
@@ -47,14 +49,13 @@ def test_the_camera_tells_the_media_bottle_at_two_fills_apart(cell: Cell) -> Non
         truth, estimate = camera_estimate(cell, "media_bottle")
         assert truth == pytest.approx(volume_ml) and estimate.method == "geometry"
         readings[volume_ml] = estimate
-    low, high = readings[150.0], readings[450.0]
-    # Told apart: the two 90 % intervals do not overlap, in the right order, and the estimates are as far apart
-    # as at least half the true 300 mL. (How close each comes: bench/results/vision_level_twin.md.)
-    assert low.interval_high_ml < high.interval_low_ml
-    assert high.volume_ml - low.volume_ml > 150.0
-    capacity = get_container("Gibco_500mL").capacity_ml
-    for estimate in (low, high):
-        assert 0.0 <= estimate.interval_low_ml <= estimate.volume_ml <= estimate.interval_high_ml <= capacity + 1e-6
+    for volume_ml, estimate in readings.items():
+        assert estimate.volume_ml == pytest.approx(volume_ml, rel=0.10)
+        assert 0.0 <= estimate.interval_low_ml <= estimate.volume_ml <= estimate.interval_high_ml
+    # Told apart: the two 90 % intervals do not overlap. (How close the camera comes over many scenes and fills:
+    # bench/results/vision_level_twin.md.)
+    assert readings[150.0].interval_high_ml < readings[450.0].interval_low_ml
+    assert readings[450.0].interval_high_ml <= get_container("Gibco_500mL").capacity_ml + 1e-6
 
 
 def test_a_bottle_of_unknown_fill_is_read_by_the_camera_and_poured_from(cell: Cell) -> None:
