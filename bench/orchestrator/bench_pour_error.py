@@ -19,13 +19,15 @@ bottle is entered again with no volume (``PUT /inventory/{name}`` without ``volu
 its capacity), so the start volume of its first pour comes from the camera alone. ``known`` (the default): the
 record holds the twin's true volumes after each replacement. ``--start-volume known,camera`` runs both, one
 after the other, with the same seeds and runs, and writes them side by side with the ratio of their RMSEs.
+``--gateway-seed`` is the twin's seed (``LABPOUR_GATEWAY_SEED``): the scene its fixed camera sees each container
+in (bench, lamp, glass, tint), so another seed measures the camera start in another cell.
 
 Results: var/bench/orchestrator/<label>.jsonl (``<label>-camera.jsonl`` for the camera start; one row per
 dose, resumable; ``--fresh`` starts over); the summary, with date, commit, machine, the arguments and the
 orchestrator's top-ups setting, goes to bench/results/orchestrator-<label>.md (and .json). The open-loop
 baseline beside it: ``LABPOUR_ORCHESTRATOR_POUR_TOP_UPS=0 python -m bench.orchestrator.bench_pour_error --label
 pours-open-loop``. Usage: ``python -m bench.orchestrator.bench_pour_error [--runs 20] [--wash-ml 30]
-[--media-ml 50] [--start-volume known|camera|known,camera] [--label pours] [--fresh]``
+[--media-ml 50] [--start-volume known|camera|known,camera] [--gateway-seed 0] [--label pours] [--fresh]``
 """
 
 from __future__ import annotations
@@ -174,7 +176,7 @@ def measure(args: argparse.Namespace, start_volume: str) -> list[dict[str, Any]]
     done = {r["i"] for r in load(results)}
     todo = [i for i in range(args.runs) if i not in done]
     if todo:
-        stack = start(label)
+        stack = start(label, gateway_env={"LABPOUR_GATEWAY_SEED": str(args.gateway_seed)})
         lims = Lims(stack)
         need = {"wash_bottle": args.min_start + args.wash_ml, "media_bottle": args.min_start + args.media_ml}
 
@@ -242,6 +244,7 @@ def main() -> None:
         default="known",
         help="known (the record holds the new bottles' volumes), camera (entered unread), or both: known,camera",
     )
+    parser.add_argument("--gateway-seed", type=int, default=0, help="the twin's seed: the scenes its camera sees the bottles in")
     parser.add_argument("--label", default="pours", help="name of the results files (and of the stack's folder)")
     parser.add_argument("--fresh", action="store_true")
     args = parser.parse_args()

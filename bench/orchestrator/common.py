@@ -23,11 +23,13 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
     raise SystemExit(128 + signum)  # so that the caller's ``finally: stack.down()`` runs
 
 
-def start(name: str, speed: str = "max") -> Stack:
-    """The benchmark's own stack on fresh free ports. Services left by a benchmark that was killed
-    (their pid files are still there) are stopped first: they listen on the old run's ports, and
-    "already running" would otherwise leave this run waiting on ports nobody serves."""
+def start(name: str, speed: str = "max", gateway_env: dict[str, str] | None = None) -> Stack:
+    """The benchmark's own stack on fresh free ports (``gateway_env``: settings of the gateway beside the
+    demo's). Services left by a benchmark that was killed (their pid files are still there) are stopped
+    first: they listen on the old run's ports, and "already running" would otherwise leave this run waiting
+    on ports nobody serves."""
     stack = demo_stack(OUT / f"{name}-stack", speed)
+    stack.extra_env["robot-gateway"].update(gateway_env or {})
     stack.down()
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     stack.up()
