@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import base64
+import math
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 
 from labpour.core.testing import holds_throughout
@@ -623,3 +625,27 @@ def test_urscript_pour_with_an_open_bottle_in_the_gripper_moves_liquid(client: T
     left = before["media_bottle"]["liquid_ml"] - after["media_bottle"]["liquid_ml"]
     assert abs(received - ex["poured_ml"]) < 1e-3
     assert abs(left - ex["poured_ml"] - ex["spilled_ml"]) < 1e-3
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_change_medias_moves_run_whatever_the_twins_seed(tmp_path: Path, seed: int) -> None:
+    """Change media's moves, as the orchestrator sends them, up to the open wash bottle at the decapper. The seed
+    draws the IK solver's random restarts, so each seed finds other arm configurations, and each must make these
+    moves: in seed 1 the transit to the decapper went past joint 4's -360° limit."""
+    with TestClient(create_app(make_settings(tmp_path, seed=seed))) as client:
+        for job in (
+            DOOR,
+            {"kind": "pick_place", "object": "flask_1", "from_location": "incubator_shelf_1", "to_location": "microscope_stage"},
+            DOOR_CLOSE,
+            {"kind": "device", "device": "microscope", "operation": "capture"},
+            {"kind": "pick_place", "object": "flask_1", "from_location": "microscope_stage", "to_location": "decapper"},
+            {"kind": "device", "device": "decapper", "operation": "open"},
+            {"kind": "pick_place", "object": "flask_1", "from_location": "decapper", "to_location": "flask_holder"},
+            {"kind": "empty", "source": "flask_1", "receiver": "waste", "angle_deg": 135.0},
+            {"kind": "pick_place", "object": "wash_bottle", "from_location": "wash_bottle_station", "to_location": "decapper"},
+            {"kind": "device", "device": "decapper", "operation": "open"},
+        ):
+            ex = run(client, job)
+            assert ex["status"] == "succeeded", (job, ex["error"])
+        joints = client.get("/state").json()["robot"]["joints"]
+        assert all(-2 * math.pi <= q <= 2 * math.pi for q in joints)

@@ -21,7 +21,7 @@ import pinocchio as pin
 from labpour.core.contracts.gateway import DeviceJob, EmptyJob, Job, PickPlaceJob, PourJob, ScriptJob
 from labpour.gateway import devices
 from labpour.gateway.cell import R_TOOL_CONTAINER, UP, Cell, CellError, CellObject, GraspPlan
-from labpour.gateway.kinematics import UR5eKinematics, pose_to_se3, se3_to_pose
+from labpour.gateway.kinematics import JOINT_LOWER, JOINT_UPPER, UR5eKinematics, pose_to_se3, se3_to_pose
 from labpour.gateway.motion import CONTROL_PERIOD_S, SET_POINT_EVERY, MotionError
 from labpour.gateway.primitives import (
     GRIPPER_CLOSED,
@@ -199,9 +199,15 @@ class CellPlanner:
 
     @staticmethod
     def transit_q(q: np.ndarray) -> np.ndarray:
-        """The arm folded up above ``q``'s place, keeping the tool's orientation (joints 2–4 parallel)."""
-        total = q[1] + q[2] + q[3]
-        return np.array([q[0], -2.2, 2.4, total - 0.2, q[4], q[5]])
+        """The arm folded up above ``q``'s place, keeping the tool's orientation (joints 2–4 parallel).
+
+        Joint 4 takes up the sum of joints 2–4, which keeps the orientation at any whole number of turns: of
+        those within joint 4's limits, the one nearest its angle in ``q`` (a sum near -360° would otherwise
+        put it past its limit)."""
+        wrist = q[1] + q[2] + q[3] - 0.2
+        turns = np.arange(-3, 4) * 2 * math.pi
+        wrist = min((w for w in wrist + turns if JOINT_LOWER[3] <= w <= JOINT_UPPER[3]), key=lambda w: abs(w - q[3]))
+        return np.array([q[0], -2.2, 2.4, wrist, q[4], q[5]])
 
     def _movej(self, cursor: _Cursor, q: np.ndarray, event: str) -> None:
         cursor.steps.append(MoveJ(q, self.movej_a, self.movej_v, event))
