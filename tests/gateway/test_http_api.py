@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import base64
-import math
 from pathlib import Path
 
 import pytest
@@ -629,10 +628,13 @@ def test_urscript_pour_with_an_open_bottle_in_the_gripper_moves_liquid(client: T
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_change_medias_moves_run_whatever_the_twins_seed(tmp_path: Path, seed: int) -> None:
-    """Change media's moves, as the orchestrator sends them, up to the open wash bottle at the decapper. The seed
-    draws the IK solver's random restarts, so each seed finds other arm configurations, and each must make these
-    moves: in seed 1 the transit to the decapper went past joint 4's -360° limit."""
+    """Change media's moves, as the orchestrator sends them, up to the wash pour. The seed draws the twin's
+    per-pour variations and the IK solver's random restarts; the arm's grasps, and so its motions, must not depend
+    on it. With seed 1 the transit to the decapper went past joint 4's -360° limit, and then the wash bottle was
+    grasped elbow-down at the decapper, from where the pour's approach swept the upper arm through the table."""
     with TestClient(create_app(make_settings(tmp_path, seed=seed))) as client:
+        reply = client.post("/reset", json={"liquid_ml": {"wash_bottle": 450.0}})
+        assert reply.status_code == 200, reply.text
         for job in (
             DOOR,
             {"kind": "pick_place", "object": "flask_1", "from_location": "incubator_shelf_1", "to_location": "microscope_stage"},
@@ -647,5 +649,10 @@ def test_change_medias_moves_run_whatever_the_twins_seed(tmp_path: Path, seed: i
         ):
             ex = run(client, job)
             assert ex["status"] == "succeeded", (job, ex["error"])
-        joints = client.get("/state").json()["robot"]["joints"]
-        assert all(-2 * math.pi <= q <= 2 * math.pi for q in joints)
+        before = client.get("/state").json()["objects"]
+        plan = pour_plan(client.get("/cell").json(), stop_deg=FLOWING_STOP_DEG, speed_deg_s=2.0, hold_s=1.0)
+        ex = run(client, {"kind": "pour", "plan": plan, "source": "wash_bottle", "receiver": "flask_1"})
+        assert ex["status"] == "succeeded", ex["error"]
+        after = client.get("/state").json()["objects"]
+        received = after["flask_1"]["liquid_ml"] - before["flask_1"]["liquid_ml"]
+        assert received == pytest.approx(ex["poured_ml"], abs=1e-3) and received > 10.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 import pinocchio as pin
@@ -73,8 +74,12 @@ class CellGrasps(CellCollisions):
         poses = self.grasp_poses(obj, location)
         ref = self.reference_q(np.array(poses["grasp"][:3]))
         candidates: list[np.ndarray] = []
-        seeds = [ref] + [ref + self.rng.normal(0, 0.6, 6) for _ in range(24)]
-        seeds += [self.rng.uniform(-math.pi, math.pi, 6) for _ in range(24)]
+        # The IK starts are drawn from the key, not from the cell's generator: a grasp is the same whatever the
+        # twin's seed and whatever was planned before (from the cell's generator, seed 1's history left the
+        # decapper with an elbow-down grasp, from which the pour's approach swept the upper arm through the table).
+        starts = np.random.default_rng(zlib.crc32(repr(key).encode()))
+        seeds = [ref] + [ref + starts.normal(0, 0.6, 6) for _ in range(24)]
+        seeds += [starts.uniform(-math.pi, math.pi, 6) for _ in range(24)]
         for seed in seeds:
             res = self.kin.inverse(poses["grasp"], seed, seeds=0, max_iter=60)
             if res.q is not None and all(np.abs(res.q - c).max() > 1e-3 for c in candidates):
