@@ -126,6 +126,16 @@ class Connection:
         self.writer.close()
 
 
+def table_row(
+    name: str, requests: int, rate: float, p50_ms: float, p99_ms: float, max_ms: float, errors: int, received: int
+) -> str:
+    """One target's row of the results table, whichever generator measured it."""
+    return (
+        f"| {name} | {requests} | {rate:.0f} | {p50_ms:.1f} | {p99_ms:.1f} | {max_ms:.1f} | {errors} | "
+        f"{received / max(requests, 1):.0f} |"
+    )
+
+
 @dataclass
 class Tally:
     latencies: list[float] = field(default_factory=list)
@@ -137,11 +147,7 @@ class Tally:
     def line(self, name: str) -> str:
         ms = sorted(x * 1000 for x in self.latencies) or [0.0]
         p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
-        return (
-            f"| {name} | {len(self.latencies)} | {len(self.latencies) / self.seconds:.0f} | "
-            f"{statistics.median(ms):.1f} | {p99:.1f} | {ms[-1]:.1f} | {self.errors} | "
-            f"{self.received / max(len(self.latencies), 1):.0f} |"
-        )
+        return table_row(name, len(self.latencies), self.rate, statistics.median(ms), p99, ms[-1], self.errors, self.received)
 
     @property
     def rate(self) -> float:
@@ -234,10 +240,10 @@ class WrkTally:
     body_bytes: int = 0
 
     def line(self, name: str) -> str:
-        return (
-            f"| {name} | {self.requests} | {self.rate:.0f} | {statistics.median(self.p50_ms):.1f} | "
-            f"{max(self.p99_ms):.1f} | {max(self.max_ms):.1f} | {self.errors} | {self.received / max(self.requests, 1):.0f} |"
-        )
+        return table_row(
+            name, self.requests, self.rate, statistics.median(self.p50_ms), max(self.p99_ms), max(self.max_ms), self.errors,
+            self.received,
+        )  # fmt: skip
 
     @property
     def rate(self) -> float:
