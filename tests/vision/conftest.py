@@ -1,17 +1,30 @@
-"""Tiny datasets written in the real TransProteus, Vector-LabPics and LabLiquidVolume formats."""
+"""The vision service in process, and tiny datasets written in the real TransProteus, Vector-LabPics and
+LabLiquidVolume formats."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 
+from labpour.vision.app import create_app
 from labpour.vision.data.exr import write_exr
+from labpour.vision.settings import VisionSettings
 
 H, W = 48, 64
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory) -> Iterator[TestClient]:
+    """The vision service with its shipped models, one per test module (they take seconds to load)."""
+    settings = VisionSettings(state_dir=tmp_path_factory.mktemp("vision"), port=0)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        yield c
 
 
 def _disk(cx: int, cy: int, r: int) -> np.ndarray:

@@ -4,26 +4,15 @@ from __future__ import annotations
 
 import base64
 import io
-from collections.abc import Iterator
 
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 from PIL import Image
 
 from labpour.core.containers import CONTAINERS
 from labpour.core.problems import PROBLEM_MEDIA_TYPE
 from labpour.render import render_container_view, render_microscope_image
-from labpour.vision.app import create_app
-from labpour.vision.settings import VisionSettings
-
-
-@pytest.fixture(scope="module")
-def client(tmp_path_factory) -> Iterator[TestClient]:
-    settings = VisionSettings(state_dir=tmp_path_factory.mktemp("vision"), port=0)
-    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
-        yield c
 
 
 def png(array: np.ndarray) -> bytes:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 
 import cv2
 import numpy as np
@@ -18,13 +17,6 @@ from labpour.vision.level.estimator import MIN_OUTLINE_CONTRAST, silhouette
 from labpour.vision.settings import VisionSettings
 
 VESSEL = "Gibco_500mL"
-
-
-@pytest.fixture(scope="module")
-def client(tmp_path_factory) -> Iterator[TestClient]:
-    settings = VisionSettings(state_dir=tmp_path_factory.mktemp("vision"), port=0)
-    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import base64
 import json
-from collections.abc import Iterator
 
 import cv2
 import numpy as np
@@ -13,10 +12,8 @@ from fastapi.testclient import TestClient
 
 from labpour.core.containers import get_container
 from labpour.render import render_container_view
-from labpour.vision.app import create_app
 from labpour.vision.level.reading import EMPTY_OR_FULL_MASS, NEAR_FLOOR_ROWS, read_rows
 from labpour.vision.level.strips import ROWS
-from labpour.vision.settings import VisionSettings
 
 VESSEL = "Cell_Flask_160mL"
 
@@ -58,13 +55,6 @@ class FixedLogits:
                 return self.then.run(outputs, feeds)
             self.calls -= 1
         return [np.repeat(self.logits[None], len(feeds["strips"]), axis=0)]
-
-
-@pytest.fixture(scope="module")
-def client(tmp_path_factory) -> Iterator[TestClient]:
-    settings = VisionSettings(state_dir=tmp_path_factory.mktemp("vision"), port=0)
-    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")
