@@ -138,7 +138,8 @@ class EstimateVolumeResponse(WireModel):
         default_factory=list,
         description="About the views together: `views-disagree` when two views' intervals do not overlap, or fewer "
         "than half of three or more hold their median (the interval then spans them all); `views-outlying` names "
-        "the views left out of the interval because theirs does not hold the median.",
+        "the views left out of the interval because theirs does not hold the median; `views-empty-or-full` names "
+        "the views left out because their wall shows no liquid line while another view's does.",
     )
     vessel: str | None = None
     vessel_volume_ml: float | None = None
