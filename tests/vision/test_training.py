@@ -246,13 +246,66 @@ def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path, lev
 
 
 @pytest.mark.sim  # renders with Mitsuba
-def test_lve_refuses_ground_truth_maps_of_a_level_folder(tmp_path):
-    data = tmp_path / "level-one"
-    render = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(data), "--count", "1", "--seed", "5000"]
-    subprocess.run([*render, "--width", "32", "--height", "24", "--spp", "1", "--workers", "1", "--no-progress"], check=True)
-    train = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(data), "--out", str(tmp_path / "run")]
-    out = subprocess.run([*train, "--source", "gt", "--epochs", "1"], check=False, capture_output=True, text=True)
-    assert out.returncode != 0 and "--source processed" in out.stderr
+def test_a_level_render_reads_in_the_sdes_view_with_its_labels_warped_alike(level_folder):
+    """The SDE trains on level renders as it serves them: the image warped to the training camera, and the masks
+    and depths by the same warp; pixels past the rendered crop are outside the ROI."""
+    from labpour.vision.data import level_renders
+    from labpour.vision.inference import to_training_view
+    from labpour.vision.level import data as level_data
+
+    stem = next(s for s in level_data.complete_stems(level_folder, "train") if level_data.read_ground_truth(s)[0]["liquid"].any())
+    rgb, meta = level_data.read_sample(stem)
+    masks, depths = level_data.read_ground_truth(stem)
+    k = meta["intrinsics"]
+    intrinsics = (k["fx"], k["fy"], k["cx"], k["cy"])
+    sample = level_renders.read_sample(stem, (240, 320))
+    assert np.array_equal(sample.rgb, to_training_view(rgb, (240, 320), intrinsics))
+    image = np.repeat((masks["vessel"].astype(np.uint8) * 255)[..., None], 3, axis=2)
+    # the RGB warp replicates the border past the crop; the labels there are outside the ROI
+    expected = (to_training_view(image, (240, 320), intrinsics)[..., 0] >= 128) & sample.roi
+    assert (expected & sample.vessel_mask).sum() / (expected | sample.vessel_mask).sum() > 0.8
+    # nearest neighbour: every warped depth is one the render has, and none lies outside its mask
+    assert set(np.unique(sample.liquid_depth[sample.liquid_mask])) <= set(np.unique(depths["liquid"]))
+    assert not sample.liquid_depth[~sample.liquid_mask].any()
+    scale = 304.125 / k["fx"]  # the training camera's focal length at 320×240 over the render's
+    assert sample.roi.sum() == pytest.approx(meta["intrinsics"]["width"] * meta["intrinsics"]["height"] * scale**2, rel=0.1)
+    assert sample.volume_ml == meta["volume_ml"] and sample.vessel == meta["vessel"]
+
+
+@pytest.mark.sim  # renders with Mitsuba
+def test_the_sde_fine_tunes_on_level_renders_and_its_new_maps_feed_the_lve(tmp_path, level_folder):
+    """``train sde --data LEVEL --export MODELS`` trains on level renders and replaces the folder's SDE under a
+    new version; an LVE then trained there on ``processed`` maps reads the new SDE's, and one trained on ``gt``
+    maps and scored on ``processed`` ones caches one of each."""
+    models, sde_run, lve_run = tmp_path / "models", tmp_path / "sde", tmp_path / "lve"
+    shutil.copytree(MODELS_DIR, models)
+    before = json.loads((models / "manifest.json").read_text())
+    sde = [sys.executable, "-m", "labpour.vision.train", "sde", "--data", str(level_folder), "--out", str(sde_run)]
+    sde += ["--epochs", "1", "--threads", "1", "--init", str(MODELS_DIR / "sde.onnx"), "--export", str(models)]
+    subprocess.run(sde, check=True, capture_output=True)
+    metrics = json.loads((sde_run / "metrics.json").read_text())
+    splits = [json.loads(p.read_text())["split"] for p in level_folder.glob("[0-9]*.json")]
+    assert (metrics["train_samples"], metrics["test_samples"]) == (splits.count("train"), splits.count("test"))
+    after = json.loads((models / "manifest.json").read_text())
+    assert after["sha256"]["sde"] != before["sha256"]["sde"] and after["version"] != before["version"]
+    assert after["metrics"]["segmentation_depth"]["mean_iou"] == metrics["test_metrics"]["mean_iou"]
+
+    def train_lve(out, models, *source):
+        command = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(level_folder), "--out", str(out)]
+        command += ["--variant", "depth", "--epochs", "1", "--threads", "1", "--models", str(models), "--mirror", *source]
+        subprocess.run(command, check=True, capture_output=True)
+
+    train_lve(lve_run, models, "--source", "gt", "--test-source", "processed")
+    caches = sorted(p.name.removeprefix("lve-maps-level-small-").rsplit("-", 1)[0] for p in lve_run.glob("lve-maps-*.npz"))
+    assert caches == ["test-processed", "train-gt"]
+    shipped_run = tmp_path / "lve-on-shipped-sde"
+    train_lve(shipped_run, MODELS_DIR, "--source", "processed")
+    theirs = next(shipped_run.glob("lve-maps-level-small-test-processed-*.npz"))
+    ours = next(lve_run.glob("lve-maps-level-small-test-processed-*.npz"))
+    assert theirs.name != ours.name  # each SDE's maps are cached apart
+    with np.load(theirs) as a, np.load(ours) as b:
+        assert not np.array_equal(a["planes"], b["planes"])
+    assert json.loads((lve_run / "metrics.json").read_text())["test_source"] == "processed"
 
 
 @pytest.mark.sim  # renders with Mitsuba

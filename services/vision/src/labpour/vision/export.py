@@ -148,6 +148,38 @@ def replace_lve(models_dir: Path, lve: torch.nn.Module, variant: LVEVariant, met
     return path
 
 
+def export_sde(sde: torch.nn.Module, path: Path) -> None:
+    """The SDE as ONNX: input ``rgb`` (N×3×H×W, 0–255, at the training size), outputs ``mask_logits`` and ``log_depths``."""
+    import torch
+
+    from labpour.vision.training.data import TRAIN_SIZE
+
+    h, w = TRAIN_SIZE
+    export_model(
+        sde,
+        (torch.rand(1, 3, h, w) * 255,),
+        path,
+        ["rgb"],
+        ["mask_logits", "log_depths"],
+        {"rgb": {0: "batch"}, "mask_logits": {0: "batch"}, "log_depths": {0: "batch"}},
+    )
+
+
+def replace_sde(models_dir: Path, sde: torch.nn.Module, backbone: str, metrics: dict[str, float]) -> Path:
+    """Write a retrained SDE into a models folder and give the folder a new version. The LVE variants there were
+    trained on the old SDE's maps: their entries stay until each is retrained (``train lve --export``)."""
+    path = models_dir / SDE_FILE
+    export_sde(sde, path)
+    manifest_path = models_dir / MANIFEST_FILE
+    manifest = json.loads(manifest_path.read_text())
+    manifest["version"] = time.strftime("%Y%m%d-%H%M")
+    manifest["backbone"] = backbone
+    manifest["sha256"]["sde"] = _sha256(path)
+    manifest.setdefault("metrics", {})["segmentation_depth"] = metrics
+    manifest_path.write_text(json.dumps(manifest, indent=1))
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     import torch
 
@@ -168,15 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     sde = SDE(args.backbone)
     sde.load_state_dict(torch.load(args.sde, weights_only=True))
-    h, w = TRAIN_SIZE
-    export_model(
-        sde,
-        (torch.rand(1, 3, h, w) * 255,),
-        args.out / SDE_FILE,
-        ["rgb"],
-        ["mask_logits", "log_depths"],
-        {"rgb": {0: "batch"}, "mask_logits": {0: "batch"}, "log_depths": {0: "batch"}},
-    )
+    export_sde(sde, args.out / SDE_FILE)
     files: dict[str, str] = {"sde": SDE_FILE}
     for variant, filename in LVE_FILES.items():
         weights = getattr(args, f"lve_{variant}")

@@ -65,11 +65,15 @@ def training_intrinsics(hw: tuple[int, int]) -> tuple[float, float, float]:
     return focal, w / 2.0, h / 2.0
 
 
-def to_training_view(rgb: np.ndarray, hw: tuple[int, int], intrinsics: tuple[float, float, float, float] | None) -> np.ndarray:
-    """Warp an RGB image so it looks as if the training camera had taken it (see the module docstring)."""
+def training_view_matrix(
+    image_hw: tuple[int, int], hw: tuple[int, int], intrinsics: tuple[float, float, float, float] | None
+) -> tuple[np.ndarray, float] | None:
+    """The 2×3 affine that takes an image of ``image_hw`` with ``intrinsics`` (fx, fy, cx, cy; None: the D415
+    model at the image's own size) to the training camera at ``hw``, and its smallest scale; None when the image
+    already is that camera's, up to a plain resize."""
     h, w = hw
-    height, width = rgb.shape[:2]
-    if intrinsics is None:  # the image is from the D415 model at its own size
+    height, width = image_hw
+    if intrinsics is None:
         default = D415_INTRINSICS_640x480.scaled(width, height)
         fx, fy, cx, cy = default.fx, default.fx, width / 2.0, height / 2.0
     else:
@@ -77,10 +81,19 @@ def to_training_view(rgb: np.ndarray, hw: tuple[int, int], intrinsics: tuple[flo
     focal, tcx, tcy = training_intrinsics(hw)
     sx, sy = focal / fx, focal / fy
     if abs(sx * width - w) < 0.5 and abs(sy * height - h) < 0.5 and abs(cx - width / 2) < 0.5 and abs(cy - height / 2) < 0.5:
+        return None
+    return np.array([[sx, 0.0, tcx - sx * cx], [0.0, sy, tcy - sy * cy]], dtype=np.float64), min(sx, sy)
+
+
+def to_training_view(rgb: np.ndarray, hw: tuple[int, int], intrinsics: tuple[float, float, float, float] | None) -> np.ndarray:
+    """Warp an RGB image so it looks as if the training camera had taken it (see the module docstring)."""
+    h, w = hw
+    warp = training_view_matrix(rgb.shape[:2], hw, intrinsics)
+    if warp is None:
         return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-    matrix = np.array([[sx, 0.0, tcx - sx * cx], [0.0, sy, tcy - sy * cy]], dtype=np.float64)
-    if sx < 1 or sy < 1:  # shrink: blur first so the warp does not alias
-        sigma = max(0.5 / min(sx, sy) - 0.5, 0.0)
+    matrix, scale = warp
+    if scale < 1:  # shrink: blur first so the warp does not alias
+        sigma = max(0.5 / scale - 0.5, 0.0)
         if sigma > 0.3:
             rgb = cv2.GaussianBlur(rgb, (0, 0), sigma)
     return cv2.warpAffine(rgb, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -91,6 +104,14 @@ def _softmax_foreground(logits: np.ndarray) -> np.ndarray:
     diff = logits[..., 1, :, :] - logits[..., 0, :, :]
     probability: np.ndarray = 1.0 / (1.0 + np.exp(-np.clip(diff, -50, 50)))
     return probability
+
+
+def lve_planes_of(masks: np.ndarray, depths: np.ndarray, lve_hw: tuple[int, ...]) -> np.ndarray:
+    """The LVE's four input planes from vessel and liquid masks (2×H×W bool) and depths (2×H×W metres) in the
+    training view, 4×h×w float32 at ``lve_hw``: the two masks, then each depth zero outside its mask."""
+    planes = [masks[0], masks[1], depths[0] * masks[0], depths[1] * masks[1]]
+    size = (int(lve_hw[1]), int(lve_hw[0]))
+    return np.stack([cv2.resize(p.astype(np.float32), size, interpolation=cv2.INTER_LINEAR) for p in planes])
 
 
 class VolumeEstimator:
@@ -192,9 +213,7 @@ class VolumeEstimator:
         mask, vessel depth and liquid depth (each depth zero outside its mask). The depth variants read the last
         two, the masks variant the first two; training on level renders uses the same planes."""
         depths = np.exp(seg.log_depths[:2]).astype(np.float32)
-        planes = [seg.masks[0], seg.masks[1], depths[0] * seg.masks[0], depths[1] * seg.masks[1]]
-        size = tuple(self.manifest["lve_input_hw"])[::-1]
-        return np.stack([cv2.resize(p.astype(np.float32), size, interpolation=cv2.INTER_LINEAR) for p in planes])
+        return lve_planes_of(seg.masks[:2], depths, tuple(self.manifest["lve_input_hw"]))
 
     def lve_volume(self, variant: str, planes: np.ndarray, vessel_volume_ml: float | None = None) -> float:
         """One LVE variant's volume (mL, not negative) from :meth:`lve_planes`; depth_volume needs the vessel's."""

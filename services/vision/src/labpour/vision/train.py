@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, Subset
 
 from labpour.core.provenance import machine
 from labpour.vision.data import lablv
+from labpour.vision.inference import MODELS_DIR
 from labpour.vision.models import LVE, LVE_INPUT_HW, SDE, liquid_height_log_loss, lve_inputs, scale_invariant_log_loss
 from labpour.vision.training import metrics as M
 from labpour.vision.training.data import TRAIN_SIZE, SampleTensors, TensorSample, gather_items, split_folders
@@ -225,15 +226,28 @@ def initialise(model: torch.nn.Module, path: Path) -> None:
         model.load_state_dict(torch.load(path, weights_only=True))
 
 
+def _by_format(roots: list[Path]) -> tuple[list[Path], list[Path]]:
+    """``--data`` roots split into LabLiquidVolume roots and level render folders (which hold ``NNNNNN.json``)."""
+    from labpour.vision.level import data as level_data
+
+    level = [Path(root) for root in roots if level_data.complete_stems(Path(root))]
+    return [Path(root) for root in roots if Path(root) not in level], level
+
+
 def train_sde(args: argparse.Namespace) -> dict[str, object]:
     _threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
+    lablv_roots, level_roots = _by_format(args.data)
     train_items = gather_items(
-        lablv_roots=args.data, transproteus_roots=args.transproteus, labpics_roots=args.labpics, split="train"
+        lablv_roots=lablv_roots,
+        level_roots=level_roots,
+        transproteus_roots=args.transproteus,
+        labpics_roots=args.labpics,
+        split="train",
     )
-    test_items = gather_items(lablv_roots=args.data, split="test")
+    test_items = gather_items(lablv_roots=lablv_roots, level_roots=level_roots, split="test")
     if not train_items:
         raise SystemExit("no training samples found")
     crop = _parse_hw(args.crop) if args.crop else None
@@ -343,6 +357,10 @@ def train_sde(args: argparse.Namespace) -> dict[str, object]:
             "SDE training",
         )
     write_model_card(out / "MODEL_CARD.md", summary, final)
+    if args.export is not None:
+        from labpour.vision.export import replace_sde
+
+        print(f"exported {replace_sde(Path(args.export), model, args.backbone, final)}", flush=True)
     return summary
 
 
@@ -425,32 +443,40 @@ def _concatenate(parts: list[LVEArrays]) -> LVEArrays:
     )
 
 
-def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path) -> LVEArrays:
-    """LVE inputs of a level sample folder (``python -m labpour.vision.level.data``): the shipped SDE's masks and
-    depths of each image, warped to the training camera from the sample's intrinsics (``VolumeEstimator.lve_planes``,
-    what ``estimate`` serves the LVE). Cached per folder, split and SDE."""
+def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path, models_dir: Path) -> LVEArrays:
+    """LVE inputs of a level sample folder (``python -m labpour.vision.level.data``), in the training view the SDE
+    reads: ``processed``, the SDE's masks and depths of each image as served (``VolumeEstimator.lve_planes``;
+    the SDE of ``models_dir``); ``gt``, the ground truth's. Cached per folder, split and source (and SDE)."""
     import hashlib
 
     from labpour.core.containers import get_container
+    from labpour.vision.data import level_renders
     from labpour.vision.generate import vessel_volume_ml
-    from labpour.vision.inference import MODELS_DIR, VolumeEstimator
+    from labpour.vision.inference import VolumeEstimator, lve_planes_of
     from labpour.vision.level import data as level_data
 
-    if source != "processed":
-        raise SystemExit(f"{root}: level sample folders give the SDE's maps only (--source processed)")
-    version = json.loads((MODELS_DIR / "manifest.json").read_text())["version"]
+    manifest = json.loads((models_dir / "manifest.json").read_text())
+    maker = manifest["sha256"]["sde"] if source == "processed" else "ground-truth"
     stems = level_data.complete_stems(root, split)
-    key = hashlib.sha1(json.dumps([version, root.name, split, [s.name for s in stems]]).encode()).hexdigest()[:12]
-    path = cache / f"lve-maps-{root.name}-{split}-{key}.npz"
+    key = hashlib.sha1(json.dumps([maker, root.name, split, [s.name for s in stems]]).encode()).hexdigest()[:12]
+    path = cache / f"lve-maps-{root.name}-{split}-{source}-{key}.npz"
     if not path.is_file():
         from tqdm import tqdm
 
-        sde = VolumeEstimator()  # loaded only when the maps are not cached yet
+        sde = VolumeEstimator(models_dir) if source == "processed" else None  # loaded only when not cached yet
         planes, volumes, vessel_volumes, vessels = [], [], [], []
-        for stem in tqdm(stems, desc=f"SDE maps {root.name} {split}", unit="sample"):
-            rgb, meta = level_data.read_sample(stem)
-            k = meta["intrinsics"]
-            planes.append(sde.lve_planes(sde.segment(rgb, (k["fx"], k["fy"], k["cx"], k["cy"]))))
+        for stem in tqdm(stems, desc=f"{source} maps {root.name} {split}", unit="sample"):
+            if sde is not None:
+                rgb, meta = level_data.read_sample(stem)
+                k = meta["intrinsics"]
+                planes.append(sde.lve_planes(sde.segment(rgb, (k["fx"], k["fy"], k["cx"], k["cy"]))))
+            else:
+                sample = level_renders.read_sample(stem, TRAIN_SIZE)
+                meta = sample.meta
+                vm, lm, vd, ld = sample.vessel_mask, sample.liquid_mask, sample.vessel_depth, sample.liquid_depth
+                assert vm is not None and lm is not None and vd is not None and ld is not None  # a level render has all
+                masks, depths = np.stack([vm, lm]), np.stack([vd, ld])
+                planes.append(lve_planes_of(masks, depths, manifest["lve_input_hw"]))
             volumes.append(meta["volume_ml"])
             vessel_volumes.append(vessel_volume_ml(get_container(meta["vessel"])))
             vessels.append(meta["vessel"])
@@ -468,11 +494,11 @@ def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: 
         return LVEArrays(np.ascontiguousarray(maps), z["volume"], z["vessel_volume"], [str(v) for v in z["vessels"]])
 
 
-def _lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path) -> LVEArrays:
+def _lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path, models_dir: Path) -> LVEArrays:
     from labpour.vision.level import data as level_data
 
     if level_data.complete_stems(root):
-        return _level_lve_arrays(root, split, source, variant, cache)
+        return _level_lve_arrays(root, split, source, variant, cache, models_dir)
     folders = split_folders(root, split)
     maps: list[NDArray[np.float32]] = []
     volumes: list[float] = []
@@ -533,8 +559,12 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
-    train = _concatenate([_lve_arrays(Path(root), "train", args.source, args.variant, out) for root in args.data])
-    tests = {Path(root).name: _lve_arrays(Path(root), "test", args.source, args.variant, out) for root in args.data}
+
+    def arrays(root: Path, split: str, source: str) -> LVEArrays:
+        return _lve_arrays(Path(root), split, source, args.variant, out, args.models)
+
+    train = _concatenate([arrays(root, "train", args.source) for root in args.data])
+    tests = {Path(root).name: arrays(root, "test", args.test_source or args.source) for root in args.data}
     test = _concatenate(list(tests.values()))
     n = len(train.volume)
     if n == 0:
@@ -554,6 +584,7 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
     started = time.perf_counter()
     budget_s = args.max_minutes * 60 if args.max_minutes else float("inf")
     maps_t, vol_t, vv_t = (torch.from_numpy(a) for a in (train.maps, train.volume, train.vessel_volume))
+    mirror_rng = torch.Generator().manual_seed(args.seed + 7919 * (state.epoch + 1))
     while state.epoch < args.epochs:
         t0 = time.perf_counter()
         model.train()
@@ -565,7 +596,11 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
             idx = order[i : i + args.batch_size]
             if len(idx) < 2:
                 continue  # batch norm needs two samples
-            pred = model(maps_t[idx], vv_t[idx] if args.variant == "depth_volume" else None)
+            maps = maps_t[idx]
+            if args.mirror:  # a mirrored view holds the same volume
+                flip = torch.rand(len(idx), generator=mirror_rng) < 0.5
+                maps = torch.where(flip[:, None, None, None], maps.flip(-1), maps)
+            pred = model(maps, vv_t[idx] if args.variant == "depth_volume" else None)
             loss = lve_loss(pred, vol_t[idx], args.loss)
             optimizer.zero_grad(set_to_none=True)
             torch.autograd.backward(loss)
@@ -612,6 +647,8 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
     summary: dict[str, object] = {
         "model": f"LVE/{args.variant}",
         "source": args.source,
+        "test_source": args.test_source or args.source,
+        "mirror": args.mirror,
         "loss": args.loss,
         "epochs_done": state.epoch,
         "train_samples": n,
@@ -673,7 +710,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Train the vision models")
     sub = parser.add_subparsers(dest="command", required=True)
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--data", type=Path, action="append", default=[], help="LabLiquidVolume-format root")
+    common.add_argument("--data", type=Path, action="append", default=[], help="LabLiquidVolume root or level render folder")
     common.add_argument("--out", type=Path, required=False)
     common.add_argument("--threads", type=int, default=2)
     common.add_argument("--seed", type=int, default=0)
@@ -701,12 +738,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--crop", default="192x256", help="random training crop HxW ('' for whole images)")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (.pt or a shipped .onnx)")
+    p.add_argument(
+        "--export", type=Path, default=None, help="models folder: replace its SDE (a new version: retrain its LVEs after)"
+    )
     p = sub.add_parser("process", parents=[common])
     p.add_argument("--sde", type=Path, required=True)
     p.add_argument("--overwrite", action="store_true")
     p = sub.add_parser("lve", parents=[common])
     p.add_argument("--variant", choices=["depth", "depth_volume", "masks"], default="depth")
-    p.add_argument("--source", choices=["processed", "gt"], default="processed")
+    p.add_argument("--source", choices=["processed", "gt"], default="processed", help="maps trained on")
+    p.add_argument("--test-source", choices=["processed", "gt"], default=None, help="maps scored on (default: --source)")
+    p.add_argument("--models", type=Path, default=MODELS_DIR, help="models folder whose SDE makes the processed maps")
+    p.add_argument("--mirror", action="store_true", help="mirror half of each batch's maps (left-right)")
     p.add_argument("--loss", choices=["mse", "relative"], default="mse", help="mse: the paper's; relative: see lve_loss")
     p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--batch-size", type=int, default=8)

@@ -12,13 +12,14 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from labpour.vision.data import lablv, labpics, transproteus
+from labpour.vision.data import lablv, labpics, level_renders, transproteus
 from labpour.vision.data.sample import Sample
 
 TRAIN_SIZE = (240, 320)  # H, W: the synthetic renders' size and the SDE's input size
 
-# What a sample is read from: a LabLiquidVolume or LabPics folder, or a TransProteus (scene folder, RGB file name).
-DatasetItem = tuple[Literal["lablv", "labpics"], Path] | tuple[Literal["transproteus"], tuple[Path, str]]
+# What a sample is read from: a LabLiquidVolume or LabPics folder, a level render (its path without suffix),
+# or a TransProteus (scene folder, RGB file name).
+DatasetItem = tuple[Literal["lablv", "labpics", "level"], Path] | tuple[Literal["transproteus"], tuple[Path, str]]
 
 
 class TensorSample(TypedDict):
@@ -75,6 +76,8 @@ class SampleTensors(Dataset[TensorSample]):
                 return lablv.read_sample(folder)
             case ("labpics", folder):
                 return labpics.read_sample(folder)
+            case ("level", stem):
+                return level_renders.read_sample(stem, self.size)
             case ("transproteus", (scene, name)):
                 return transproteus.read_frame(scene, name)
         raise ValueError(self.items[index][0])
@@ -173,9 +176,13 @@ def gather_items(
     lablv_roots: Sequence[Path] = (),
     transproteus_roots: Sequence[Path] = (),
     labpics_roots: Sequence[Path] = (),
+    level_roots: Sequence[Path] = (),
     split: str | None = None,
 ) -> list[DatasetItem]:
-    """Items of every given dataset; LabLiquidVolume roots with a ``split.json`` are filtered by ``split``."""
+    """Items of every given dataset; LabLiquidVolume roots with a ``split.json`` and level render folders
+    are filtered by ``split``."""
+    from labpour.vision.level import data as level_data
+
     items: list[DatasetItem] = []
     for root in lablv_roots:
         items += [("lablv", folder) for folder in split_folders(root, split)]
@@ -183,4 +190,6 @@ def gather_items(
         items += [("transproteus", entry) for entry in transproteus.frame_entries(root)]
     for root in labpics_roots:
         items += [("labpics", folder) for folder in labpics.sample_folders(root)]
+    for root in level_roots:
+        items += [("level", stem) for stem in level_data.complete_stems(root, split)]
     return items
