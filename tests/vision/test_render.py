@@ -97,6 +97,23 @@ def test_a_folder_is_not_resumed_with_another_backdrop(tmp_path):
     assert not (tmp_path / "000002.json").exists()
 
 
+def test_a_raster_folder_records_its_method_and_is_not_resumed_as_path_traced(tmp_path):
+    """The LVE's ground-truth sets are rendered with the cheap compositor: the same views and ground truth as a
+    path-traced folder of the same seed, and a folder is not continued with the other method."""
+    cmd = [sys.executable, "-m", "labpour.vision.level.data", "--count", "2", "--seed", "9000", "--vessels", "Gibco_500mL"]
+    cmd += ["--width", "64", "--height", "48", "--spp", "1", "--workers", "1", "--no-progress"]
+    raster, traced = tmp_path / "raster", tmp_path / "traced"
+    subprocess.run([*cmd, "--out", str(raster), "--method", "raster"], check=True, capture_output=True)
+    subprocess.run([*cmd, "--out", str(traced)], check=True, capture_output=True)
+    assert json.loads((raster / "generate_summary.json").read_text())["method"] == "raster"
+    assert json.loads((raster / "000001.json").read_text())["render"]["method"] == "raster"
+    with np.load(raster / "000001.npz") as a, np.load(traced / "000001.npz") as b:
+        assert all(np.array_equal(a[key], b[key]) for key in a.files)
+    again = subprocess.run([*cmd, "--out", str(raster), "--count", "3"], check=False, capture_output=True, text=True)
+    assert again.returncode != 0 and "method" in again.stderr
+    assert not (raster / "000002.json").exists()
+
+
 @pytest.mark.parametrize("confluence", [0.0, 0.3, 0.8])
 def test_microscope_image_has_the_requested_confluence(confluence):
     m = render_microscope_image(confluence, seed=5, size=(240, 320))

@@ -113,6 +113,7 @@ def render_sample(
     spp: int,
     focal_px: float | None = None,
     backdrop: str | None = None,
+    method: str = "pbr",
 ) -> dict[str, Any]:
     from PIL import Image
 
@@ -131,6 +132,7 @@ def render_sample(
         focal_px=focal_px,
         azimuth_deg=plan.get("azimuth_deg"),
         backdrop=backdrop,
+        method=method,
     )
     stem = out / f"{plan['index']:06d}"
     Image.fromarray(result.rgb).save(stem.with_suffix(".png"), optimize=False, compress_level=6)
@@ -184,13 +186,14 @@ def folder_settings(folder: Path) -> dict[str, Any]:
     if not path.is_file():
         return {}
     summary = json.loads(path.read_text())
-    return {k: summary.get(k) for k in ("width", "height", "spp", "focal_px", "backdrop", "base_seed")}
+    settings = {k: summary.get(k) for k in ("width", "height", "spp", "focal_px", "backdrop", "base_seed")}
+    return {**settings, "method": summary.get("method", "pbr")}
 
 
-def _render_one(args: tuple[str, dict[str, Any], int, int, int, float, str | None]) -> float:
-    out, plan, width, height, spp, focal_px, backdrop = args
+def _render_one(args: tuple[str, dict[str, Any], int, int, int, float, str | None, str]) -> float:
+    out, plan, width, height, spp, focal_px, backdrop, method = args
     started = time.perf_counter()
-    render_sample(Path(out), plan, width=width, height=height, spp=spp, focal_px=focal_px, backdrop=backdrop)
+    render_sample(Path(out), plan, width=width, height=height, spp=spp, focal_px=focal_px, backdrop=backdrop, method=method)
     return time.perf_counter() - started
 
 
@@ -208,13 +211,14 @@ def generate(
     names: list[str] | None = None,
     views: ViewRanges = ViewRanges(),
     backdrop: str | None = None,
+    method: str = "pbr",
 ) -> dict[str, Any]:
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
     rendered_with = folder_settings(out)
     if rendered_with and complete_stems(out):
-        wanted = {"width": width, "height": height, "spp": spp, "focal_px": focal_px, "backdrop": backdrop}
+        wanted = {"width": width, "height": height, "spp": spp, "focal_px": focal_px, "backdrop": backdrop, "method": method}
         if {k: rendered_with.get(k) for k in wanted} != wanted:
             raise SystemExit(f"{out} was rendered with {rendered_with}, not {wanted}: use another --out")
     names = names or container_names()
@@ -225,7 +229,7 @@ def generate(
         ProcessPoolExecutor(workers) as pool,
         tqdm(total=count, initial=count - len(todo), desc="render", unit="img", disable=not progress) as bar,
     ):
-        jobs = pool.map(_render_one, [(str(out), plan, width, height, spp, focal_px, backdrop) for plan in todo])
+        jobs = pool.map(_render_one, [(str(out), plan, width, height, spp, focal_px, backdrop, method) for plan in todo])
         for n, _seconds in enumerate(jobs, 1):
             bar.update(1)
             if n % 25 == 0 or n == len(todo):
@@ -251,6 +255,7 @@ def generate(
         "spp": spp,
         "focal_px": focal_px,
         "backdrop": backdrop,
+        "method": method,
         "base_seed": base_seed,
     }
     if todo or not (out / "generate_summary.json").is_file():  # a rerun with nothing left keeps the first run's record
@@ -289,6 +294,12 @@ def main(argv: list[str] | None = None) -> int:
         choices=sorted(BACKDROP_REFLECTANCE),
         help="an even mat and panel around the container, as at the cell's level camera (default: the seed's clutter)",
     )
+    parser.add_argument(
+        "--method",
+        default="pbr",
+        choices=("pbr", "raster"),
+        help="raster: the cheap compositor, for sets whose ground truth alone is used (the LVE's ground-truth maps)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
 
@@ -316,6 +327,7 @@ def main(argv: list[str] | None = None) -> int:
                 names=names,
                 views=views,
                 backdrop=args.backdrop,
+                method=args.method,
             )
         )
     )
