@@ -14,7 +14,7 @@ LOCK := constraints.txt
 INSTALL_INPUTS := Makefile requirements-dev.txt $(LOCK) $(wildcard libs/*/pyproject.toml) $(wildcard services/*/pyproject.toml)
 
 .PHONY: venv lock browser test test-fast test-all test-slow demo up down status bench lint format clean vision-retrain \
-	vision-data vision-level planner-pool planner-report compose-test
+	vision-data vision-level vision-paper planner-pool planner-report compose-test
 
 venv: $(STAMP)
 
@@ -95,6 +95,8 @@ lint: venv
 format: venv
 	scripts/format-all.sh
 
+VISION_MODELS := services/vision/src/labpour/vision/models
+
 # Long jobs (hours on this CPU); each shows progress, resumes where it stopped, and writes files to look at.
 # Render the synthetic dataset, train SDE and LVE, evaluate, export ONNX into the vision package (docs/vision.md).
 vision-retrain: venv
@@ -115,7 +117,38 @@ vision-data: venv
 vision-level: vision-data
 	nice -n 10 $(PY) -m labpour.vision.level.train --data var/vision/level var/vision/level-cell var/vision/level-twin \
 		--out var/vision/runs/level --epochs 30 --members 3 --no-liquid-probability --column-stem --calibrate-on level-cell \
-		--export services/vision/src/labpour/vision/models
+		--export $(VISION_MODELS)
+
+# The paper's SDE + LVE on the level renders (docs/vision.md, "Method sde_lve"): ground-truth maps for the LVEs
+# (raster renders at the SDE's camera, minutes), the SDE continued from the shipped one, then the depth LVEs trained on
+# ground-truth maps and all three continued on the new SDE's maps; exported into the vision package (about 2 hours;
+# the time budgets, not the epochs, end most steps on this CPU).
+LEVEL_RENDERS := --data var/vision/level --data var/vision/level-cell --data var/vision/level-twin
+vision-paper: vision-data
+	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/lve-gt --count 2400 --seed 30000 --workers 2 \
+		--width 320 --height 240 --focal-px 304.125 --spp 1 --method raster
+	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/lve-gt-cell --count 1200 --seed 40000 --workers 2 \
+		--width 320 --height 240 --focal-px 304.125 --spp 1 --method raster \
+		--vessels Gibco_500mL,Cell_Flask_160mL --elevation-deg 40,50 --distance-m 0.25,0.35
+	nice -n 10 $(PY) -m labpour.vision.train sde $(LEVEL_RENDERS) --out var/vision/runs/sde-level \
+		--init $(VISION_MODELS)/sde.onnx --lr 1e-3 --epochs 10 --max-minutes 50 --export $(VISION_MODELS)
+	for variant in depth_volume depth; do \
+		nice -n 10 $(PY) -m labpour.vision.train lve --variant $$variant --loss relative --mirror \
+			--data var/vision/lve-gt --data var/vision/lve-gt-cell $(LEVEL_RENDERS) --source gt \
+			--out var/vision/runs/lve-$$variant-gt --epochs 4 --max-minutes 12 || exit 1; \
+	done
+	nice -n 10 $(PY) -m labpour.vision.train lve --variant depth_volume --loss relative --mirror $(LEVEL_RENDERS) \
+		--init var/vision/runs/lve-depth_volume-gt/lve_depth_volume.pt --out var/vision/runs/lve-depth_volume \
+		--epochs 30 --max-minutes 10
+	nice -n 10 $(PY) -m labpour.vision.train lve --variant depth_volume --loss relative --mirror $(LEVEL_RENDERS) \
+		--init var/vision/runs/lve-depth_volume/lve_depth_volume.pt --out var/vision/runs/lve-depth_volume-lr3e-4 \
+		--lr 3e-4 --epochs 30 --max-minutes 8 --export $(VISION_MODELS)
+	nice -n 10 $(PY) -m labpour.vision.train lve --variant depth --loss relative --mirror $(LEVEL_RENDERS) \
+		--init var/vision/runs/lve-depth-gt/lve_depth.pt --out var/vision/runs/lve-depth \
+		--epochs 30 --max-minutes 8 --export $(VISION_MODELS)
+	nice -n 10 $(PY) -m labpour.vision.train lve --variant masks --loss relative --mirror $(LEVEL_RENDERS) \
+		--init $(VISION_MODELS)/lve_masks.onnx --out var/vision/runs/lve-masks \
+		--epochs 30 --max-minutes 5 --export $(VISION_MODELS)
 
 # Extend the SPlisHSPlasH pour pool and export it into the planner package (docs/planner.md).
 planner-pool: venv

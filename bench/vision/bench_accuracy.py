@@ -68,6 +68,8 @@ def read_folder(folder: Path, sde: VolumeEstimator, level: LevelEstimator, limit
             "true_ml": float(meta["volume_ml"]),
             "elevation_deg": float(meta["elevation_deg"]),
             "iou": mask_ious(seg.masks, masks, sde.input_hw, intrinsics),
+            # what the SDE's masks carry of the fill, whatever the LVE makes of them
+            "liquid_to_vessel_pixels": float(seg.masks[1].sum() / max(int(seg.masks[0].sum()), 1)),
         }
         try:
             est = level.estimate(rgb, container, CameraPose(np.array(meta["camera_to_container"])), intrinsics, seg)
@@ -168,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
             "methods": {m: summary(records, m) for m in methods},
             "geometry_by_fill": by_fill(records, "geometry"),
             "mask_iou": dict(zip(MASKS, ious.mean(axis=0).tolist(), strict=True)),
+            "pixel_ratio_within_container_r": within_container_correlation(
+                np.array([r["true_ml"] for r in records]),
+                np.array([r["liquid_to_vessel_pixels"] for r in records]),
+                [r["vessel"] for r in records],
+            ),
             "records": records,
         }
     if not results["folders"]:
@@ -191,14 +198,17 @@ def main(argv: list[str] | None = None) -> int:
         for band, s in folder_result["geometry_by_fill"].items():
             log.print(table_row([name, band, *summary_cells(s, with_correlation=False)]))
     log.print("")
-    log.print("SDE masks against the ground truth (IoU in the SDE's view, mean over the held-out images):")
+    log.print("SDE masks against the ground truth (IoU in the SDE's view, mean over the held-out images), and the")
+    log.print("within-container correlation of the true volume with the liquid mask's pixels over the vessel mask's")
+    log.print("(how much of the fill the SDE's masks carry, whatever the LVE reads from them):")
     log.print("")
-    log.print("| folder | vessel | liquid | opening | mean |")
-    log.print("|---|---|---|---|---|")
+    log.print("| folder | vessel | liquid | opening | mean | liquid/vessel pixels r |")
+    log.print("|---|---|---|---|---|---|")
     for name, folder_result in results["folders"].items():
         iou = folder_result["mask_iou"]
         mean = float(np.mean(list(iou.values())))
-        log.print(f"| {name} | {iou['vessel']:.3f} | {iou['liquid']:.3f} | {iou['opening']:.3f} | {mean:.3f} |")
+        ratio_r = folder_result["pixel_ratio_within_container_r"]
+        log.print(f"| {name} | {iou['vessel']:.3f} | {iou['liquid']:.3f} | {iou['opening']:.3f} | {mean:.3f} | {ratio_r:.2f} |")
     log.write()
     log.write_json(results)
     return 0

@@ -531,6 +531,9 @@ def _lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path, 
 RELATIVE_LOSS_FLOOR_ML = 20.0
 
 
+TRAIN_SCORED_SAMPLES = 512
+
+
 def lve_loss(pred_ml: torch.Tensor, true_ml: torch.Tensor, kind: str) -> torch.Tensor:
     """``mse``: the paper's MSE (on volume / 100 mL). ``relative``: the MSE of the error relative to the
     true volume (floored), which is what MAPE scores; MSE lets a 10 mL error on a 15 mL tube count
@@ -585,6 +588,8 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
     budget_s = args.max_minutes * 60 if args.max_minutes else float("inf")
     maps_t, vol_t, vv_t = (torch.from_numpy(a) for a in (train.maps, train.volume, train.vessel_volume))
     mirror_rng = torch.Generator().manual_seed(args.seed + 7919 * (state.epoch + 1))
+    # the training figures after each epoch come from an even subset: scoring every sample costs a third of an epoch
+    scored = np.linspace(0, n - 1, min(n, TRAIN_SCORED_SAMPLES)).round().astype(int)
     while state.epoch < args.epochs:
         t0 = time.perf_counter()
         model.train()
@@ -614,8 +619,8 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
             f"train_loss_{args.loss}": total / max(done, 1),
             "samples_this_epoch": done,
         }
-        pred_train = predict_lve(model, train.maps, train.vessel_volume)
-        record.update({f"train_{k}": v for k, v in M.volume_metrics(train.volume, pred_train).items()})
+        pred_train = predict_lve(model, train.maps[scored], train.vessel_volume[scored])
+        record.update({f"train_{k}": v for k, v in M.volume_metrics(train.volume[scored], pred_train).items()})
         if len(test.volume):
             pred_test = predict_lve(model, test.maps, test.vessel_volume)
             record.update({f"test_{k}": v for k, v in M.volume_metrics(test.volume, pred_test).items()})
