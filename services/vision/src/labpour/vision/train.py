@@ -470,13 +470,14 @@ def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: 
                 rgb, meta = level_data.read_sample(stem)
                 k = meta["intrinsics"]
                 planes.append(sde.lve_planes(sde.segment(rgb, (k["fx"], k["fy"], k["cx"], k["cy"]))))
-            else:
-                sample = level_renders.read_sample(stem, TRAIN_SIZE)
-                meta = sample.meta
-                vm, lm, vd, ld = sample.vessel_mask, sample.liquid_mask, sample.vessel_depth, sample.liquid_depth
-                assert vm is not None and lm is not None and vd is not None and ld is not None  # a level render has all
-                masks, depths = np.stack([vm, lm]), np.stack([vd, ld])
-                planes.append(lve_planes_of(masks, depths, manifest["lve_input_hw"]))
+            else:  # the ground truth alone: no image to read or warp
+                masks, depths, _roi, meta = level_renders.read_ground_truth(stem, TRAIN_SIZE)
+                pair = ("vessel", "liquid")
+                planes.append(
+                    lve_planes_of(
+                        np.stack([masks[k] for k in pair]), np.stack([depths[k] for k in pair]), manifest["lve_input_hw"]
+                    )
+                )
             volumes.append(meta["volume_ml"])
             vessel_volumes.append(vessel_volume_ml(get_container(meta["vessel"])))
             vessels.append(meta["vessel"])
@@ -530,7 +531,8 @@ def _lve_arrays(root: Path, split: str, source: str, variant: str, cache: Path, 
 # 500 mL, not a 67 % one, so the tubes' smallest fills do not drown the rest.
 RELATIVE_LOSS_FLOOR_ML = 20.0
 
-
+# After each epoch the training figures come from an even subset of this many samples: scoring every one cost a
+# third of an epoch on the ground-truth sets.
 TRAIN_SCORED_SAMPLES = 512
 
 
@@ -588,7 +590,6 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
     budget_s = args.max_minutes * 60 if args.max_minutes else float("inf")
     maps_t, vol_t, vv_t = (torch.from_numpy(a) for a in (train.maps, train.volume, train.vessel_volume))
     mirror_rng = torch.Generator().manual_seed(args.seed + 7919 * (state.epoch + 1))
-    # the training figures after each epoch come from an even subset: scoring every sample costs a third of an epoch
     scored = np.linspace(0, n - 1, min(n, TRAIN_SCORED_SAMPLES)).round().astype(int)
     while state.epoch < args.epochs:
         t0 = time.perf_counter()

@@ -10,6 +10,7 @@ rendered crop: the image there is the border's replicate, and nothing is known o
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -26,24 +27,41 @@ def _warp_labels(array: np.ndarray, warp: tuple[np.ndarray, float] | None, hw: t
     )
 
 
+def _intrinsics(meta: dict[str, Any]) -> tuple[float, float, float, float]:
+    k = meta["intrinsics"]
+    return float(k["fx"]), float(k["fy"]), float(k["cx"]), float(k["cy"])
+
+
+def read_ground_truth(
+    stem: Path, hw: tuple[int, int]
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray, dict[str, Any]]:
+    """Level render ``stem``'s ground truth in the training camera's view at ``hw`` (H, W), without its image:
+    masks (bool) and depths (metres) by name, the ROI, and the sample's metadata."""
+    from labpour.vision.inference import training_view_matrix
+    from labpour.vision.level import data as level_data
+
+    meta = level_data.read_meta(stem)
+    masks, depths = level_data.read_ground_truth(stem)
+    image_hw = masks["vessel"].shape
+    warp = training_view_matrix(image_hw, hw, _intrinsics(meta))
+    labels = {name: _warp_labels(masks[name].astype(np.uint8), warp, hw).astype(bool) for name in masks}
+    metres = {name: _warp_labels(depths[name], warp, hw).astype(np.float32) for name in depths}
+    roi = _warp_labels(np.ones(image_hw, np.uint8), warp, hw).astype(bool)
+    return labels, metres, roi, meta
+
+
 def read_sample(stem: Path, hw: tuple[int, int]) -> Sample:
     """Level render ``stem`` (its path without suffix) in the training camera's view at ``hw`` (H, W)."""
     from labpour.core.containers import get_container
     from labpour.vision.generate import vessel_volume_ml
-    from labpour.vision.inference import to_training_view, training_view_matrix
+    from labpour.vision.inference import to_training_view
     from labpour.vision.level import data as level_data
 
-    rgb, meta = level_data.read_sample(stem)
-    masks, depths = level_data.read_ground_truth(stem)
-    k = meta["intrinsics"]
-    intrinsics = (float(k["fx"]), float(k["fy"]), float(k["cx"]), float(k["cy"]))
-    warp = training_view_matrix(rgb.shape[:2], hw, intrinsics)
-    labels = {name: _warp_labels(masks[name].astype(np.uint8), warp, hw).astype(bool) for name in masks}
-    metres = {name: _warp_labels(depths[name], warp, hw).astype(np.float32) for name in depths}
-    roi = _warp_labels(np.ones(rgb.shape[:2], np.uint8), warp, hw).astype(bool)
+    labels, metres, roi, meta = read_ground_truth(stem, hw)
+    rgb, _ = level_data.read_sample(stem)
     return Sample(
         name=stem.name,
-        rgb=to_training_view(rgb, hw, intrinsics),
+        rgb=to_training_view(rgb, hw, _intrinsics(meta)),
         vessel_mask=labels["vessel"],
         liquid_mask=labels["liquid"],
         opening_mask=labels["opening"],

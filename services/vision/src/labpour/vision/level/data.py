@@ -157,7 +157,13 @@ def read_sample(stem: Path) -> tuple[np.ndarray, dict[str, Any]]:
     from PIL import Image
 
     rgb = np.asarray(Image.open(stem.with_suffix(".png")).convert("RGB"))
-    return rgb, json.loads(stem.with_suffix(".json").read_text())
+    return rgb, read_meta(stem)
+
+
+def read_meta(stem: Path) -> dict[str, Any]:
+    """The metadata of one sample (container, volume, intrinsics, pose, the render's settings)."""
+    meta: dict[str, Any] = json.loads(stem.with_suffix(".json").read_text())
+    return meta
 
 
 def read_ground_truth(stem: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
