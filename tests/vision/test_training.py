@@ -218,6 +218,7 @@ def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path, lev
     assert {"train", "test"} <= set(splits)
     train = [sys.executable, "-m", "labpour.vision.train", "lve", "--data", str(data), "--out", str(run)]
     train += ["--variant", "depth_volume", "--loss", "relative", "--epochs", "1", "--threads", "1"]
+    train += ["--lr", "1e-3", "--schedule", "cosine"]
     subprocess.run(train, check=True, capture_output=True)
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["test_by_folder"]["level-small"]["n"] == splits.count("test")
@@ -231,7 +232,11 @@ def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path, lev
     before = json.loads((models / "manifest.json").read_text())
     subprocess.run([*train, "--epochs", "2", "--export", str(models)], check=True, capture_output=True)
     assert {p: p.stat().st_mtime_ns for p in run.glob("lve-maps-*.npz")} == stamps
-    assert len(json.loads((run / "history.json").read_text())) == 2
+    history = json.loads((run / "history.json").read_text())
+    assert len(history) == 2
+    # The resumed run follows its own 2-epoch schedule from the saved step: it ends at 5 % of the peak.
+    assert "lr_scheduler" in torch.load(run / "checkpoint.pt", weights_only=False)
+    assert history[-1]["lr"] == pytest.approx(0.05e-3)
     after = json.loads((models / "manifest.json").read_text())
     assert after["sha256"]["lve_depth_volume"] != before["sha256"]["lve_depth_volume"]
     assert {k: v for k, v in after["sha256"].items() if k != "lve_depth_volume"} == {

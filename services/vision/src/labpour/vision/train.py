@@ -115,8 +115,8 @@ def _resume(
 
 
 def warmup_cosine(total_steps: int) -> Callable[[int], float]:
-    """The SDE's learning-rate factor by step: linear warm-up over 5 % of the steps, then cosine to 5 % of the
-    peak (for :class:`torch.optim.lr_scheduler.LambdaLR`)."""
+    """The learning-rate factor by step (the SDE's, and the LVE's with ``--schedule cosine``): linear warm-up over
+    5 % of the steps, then cosine to 5 % of the peak (for :class:`torch.optim.lr_scheduler.LambdaLR`)."""
     total = max(1, total_steps)
     warm = max(1, int(0.05 * total))
 
@@ -580,8 +580,10 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
         initialise(model, Path(args.init))
         initialisation = f"continued from {args.init}"
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
+    steps_per_epoch = math.ceil(n / args.batch_size)
+    scheduler = LambdaLR(optimizer, warmup_cosine(args.epochs * steps_per_epoch)) if args.schedule == "cosine" else None
     ckpt_path = out / "checkpoint.pt"
-    state = _resume(ckpt_path, model, optimizer, args.restart)
+    state = _resume(ckpt_path, model, optimizer, args.restart, scheduler, steps_per_epoch)
     if state.epoch:
         print(f"resumed after epoch {state.epoch}", flush=True)
     from tqdm import tqdm
@@ -611,6 +613,8 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
             optimizer.zero_grad(set_to_none=True)
             torch.autograd.backward(loss)
             optimizer.step()
+            if scheduler is not None:
+                scheduler.step()
             total += float(loss) * len(idx)
             done += len(idx)
             if time.perf_counter() - started > budget_s:
@@ -619,6 +623,7 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
             "epoch": state.epoch + 1,
             f"train_loss_{args.loss}": total / max(done, 1),
             "samples_this_epoch": done,
+            "lr": optimizer.param_groups[0]["lr"],
         }
         pred_train = predict_lve(model, train.maps[scored], train.vessel_volume[scored])
         record.update({f"train_{k}": v for k, v in M.volume_metrics(train.volume[scored], pred_train).items()})
@@ -629,7 +634,7 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
         state.epoch += 1
         state.train_seconds += time.perf_counter() - t0
         print(json.dumps(record), flush=True)
-        _checkpoint(ckpt_path, model, optimizer, state, args)
+        _checkpoint(ckpt_path, model, optimizer, state, args, scheduler)
         if time.perf_counter() - started > budget_s:
             print(f"time budget reached after epoch {state.epoch}")
             break
@@ -666,6 +671,7 @@ def train_lve(args: argparse.Namespace) -> dict[str, object]:
         "within_container_r": M.within_container_correlation(test.volume, pred_test, test.vessels),
         "seed": args.seed,
         "lr": args.lr,
+        "schedule": args.schedule,
         "batch_size": args.batch_size,
         "data": [str(p) for p in args.data],
         "machine": machine(threads=torch.get_num_threads()),
@@ -760,6 +766,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument(
+        "--schedule",
+        choices=["constant", "cosine"],
+        default="constant",
+        help="constant: the paper's; cosine: warm-up, then down to 5 %% of --lr over --epochs (saved in the checkpoint)",
+    )
     p.add_argument("--max-minutes", type=float, default=None)
     p.add_argument("--restart", action="store_true")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (.pt or a shipped .onnx)")

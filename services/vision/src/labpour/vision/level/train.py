@@ -49,11 +49,14 @@ def jittered_pose(pose: CameraPose, rng: np.random.Generator, rotation_deg: floa
 def build_strips(folder: Path, split: str, cache: Path, copies: int, seed: int) -> dict[str, Any]:
     """Strips, true rows and metadata of a split (cached: recomputed only when the samples change)."""
     from labpour.core.containers import get_container
+    from labpour.vision.inference import VolumeEstimator
 
     stems = data.complete_stems(folder, split)
     rendered_with = data.folder_settings(folder)  # a folder rendered again another way must not reuse the strips
+    sde = VolumeEstimator()
+    sde_hash = sde.manifest["sha256"]["sde"]  # the strips carry its liquid probability: another SDE, other strips
     key = hashlib.sha1(
-        json.dumps([STRIP_VERSION, folder.name, split, copies, seed, rendered_with, [s.name for s in stems]]).encode()
+        json.dumps([STRIP_VERSION, folder.name, split, copies, seed, rendered_with, sde_hash, [s.name for s in stems]]).encode()
     ).hexdigest()[:12]
     path = cache / f"strips-{folder.name}-{split}-{key}.npz"  # two folders of as many samples must not share one
     if path.is_file():
@@ -62,10 +65,6 @@ def build_strips(folder: Path, split: str, cache: Path, copies: int, seed: int) 
     rng = np.random.default_rng(seed)
     xs, rows, metas = [], [], []
     from tqdm import tqdm
-
-    from labpour.vision.inference import VolumeEstimator
-
-    sde = VolumeEstimator()
 
     for stem in tqdm(stems, desc=f"strips {split}", unit="sample"):
         rgb, meta = data.read_sample(stem)
