@@ -11,7 +11,8 @@ twin camera's two sides), the image goes through the shipped models as served, i
 
 Per folder and method: MAPE, median and worst error, the 90 % interval's coverage and the mean within-container
 correlation of estimate and truth (whether the estimate follows the fill). The SDE's masks are compared with the
-ground truth warped to the SDE's view (IoU per class).
+ground truth warped to the SDE's view as its training reads it (``level_renders.read_ground_truth``: nearest
+neighbour, scored inside the rendered part of the view), IoU per class.
 
 ``python -m bench.vision.bench_accuracy [--data DIR ...] [--limit N]`` prints the tables and writes
 ``bench/results/vision_accuracy.{md,json}`` (date, commit, machine). Folders that are missing are skipped, with
@@ -31,8 +32,9 @@ import numpy as np
 from bench.results import ResultLog
 from labpour.core.containers import get_container
 from labpour.render.camera import CameraPose, Intrinsics
+from labpour.vision.data import level_renders
 from labpour.vision.generate import vessel_volume_ml
-from labpour.vision.inference import MODELS_DIR, VolumeEstimator, to_training_view
+from labpour.vision.inference import MODELS_DIR, VolumeEstimator
 from labpour.vision.level import data as level_data
 from labpour.vision.level.estimator import LevelEstimator, ViewProblem
 from labpour.vision.training.metrics import within_container_correlation
@@ -41,15 +43,14 @@ DEFAULT_FOLDERS = (Path("var/vision/level"), Path("var/vision/level-cell"), Path
 MASKS = level_data.MASK_NAMES
 
 
-def mask_ious(predicted: np.ndarray, truth: dict[str, np.ndarray], hw: tuple[int, int], intrinsics: Intrinsics) -> list[float]:
-    """IoU of the SDE's masks (its view) with the ground truth warped to that view, per class."""
-    k = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+def mask_ious(predicted: np.ndarray, truth: dict[str, np.ndarray], roi: np.ndarray) -> list[float]:
+    """IoU of the SDE's masks (its view) with the ground truth in that view, per class, inside the rendered
+    part of the view (``roi``), as the SDE's training scores it."""
     ious = []
     for i, name in enumerate(MASKS):
-        image = np.repeat((truth[name].astype(np.uint8) * 255)[..., None], 3, axis=2)
-        warped = to_training_view(image, hw, k)[..., 0] >= 128
-        union = (warped | predicted[i]).sum()
-        ious.append(float((warped & predicted[i]).sum() / union) if union else 1.0)
+        p, t = predicted[i] & roi, truth[name] & roi
+        union = (p | t).sum()
+        ious.append(float((p & t).sum() / union) if union else 1.0)
     return ious
 
 
@@ -58,7 +59,7 @@ def read_folder(folder: Path, sde: VolumeEstimator, level: LevelEstimator, limit
     stems = level_data.complete_stems(folder, "test")[:limit]
     for number, stem in enumerate(stems, 1):
         rgb, meta = level_data.read_sample(stem)
-        masks, _ = level_data.read_ground_truth(stem)
+        masks, _depths, roi, _meta = level_renders.read_ground_truth(stem, sde.input_hw)
         container = get_container(meta["vessel"])
         intrinsics = Intrinsics(**meta["intrinsics"])
         seg = sde.segment(rgb, (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy))
@@ -67,7 +68,7 @@ def read_folder(folder: Path, sde: VolumeEstimator, level: LevelEstimator, limit
             "vessel": meta["vessel"],
             "true_ml": float(meta["volume_ml"]),
             "elevation_deg": float(meta["elevation_deg"]),
-            "iou": mask_ious(seg.masks, masks, sde.input_hw, intrinsics),
+            "iou": mask_ious(seg.masks, masks, roi),
             # what the SDE's masks carry of the fill, whatever the LVE makes of them
             "liquid_to_vessel_pixels": float(seg.masks[1].sum() / max(int(seg.masks[0].sum()), 1)),
         }
