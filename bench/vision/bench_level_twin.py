@@ -10,8 +10,9 @@ reply's headers (method geometry), for view 1 alone and for all the views togeth
 them (method ``views``: their median). Side by side, view 1 without the pose (the paper's SDE + LVE with the
 vessel volume). Both services run on loopback ports, as deployed.
 
-``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 5] [--views 4]`` prints a table and writes
-``bench/results/vision_level_twin.{md,json}`` (date, commit, machine).
+``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 5] [--views 4] [--save-views DIR]`` prints a table
+and writes ``bench/results/vision_level_twin.{md,json}`` (date, commit, machine); ``--save-views`` keeps every view's
+image, named by seed, vessel, fill and view, to look at the misreads.
 """
 
 from __future__ import annotations
@@ -100,7 +101,9 @@ def summary(rows: list[dict[str, Any]], key: str) -> dict[str, Any]:
     }
 
 
-def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: int, views: int) -> list[dict[str, Any]]:
+def views_of_one_scene(
+    gw: httpx.Client, vi: httpx.Client, seed: int, levels: int, views: int, save_views: Path | None = None
+) -> list[dict[str, Any]]:
     rows = []
     for name, vessel in OBJECTS.items():
         capacity = get_container(vessel).capacity_ml
@@ -115,6 +118,10 @@ def views_of_one_scene(gw: httpx.Client, vi: httpx.Client, seed: int, levels: in
             for other in others:
                 other.raise_for_status()
             headers = {k.lower(): v for k, v in shot.headers.items()}
+            if save_views is not None:  # to look at a misread: seed, vessel, fill, view
+                save_views.mkdir(parents=True, exist_ok=True)
+                for view, image in enumerate([shot, *others], 1):
+                    (save_views / f"seed{seed}-{vessel}-{volume:06.1f}ml-view{view}.png").write_bytes(image.content)
             row = {
                 "seed": seed,
                 "object": name,
@@ -145,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--views", type=int, default=4, choices=range(1, 5), help="views per fill sent together (1-4)")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--save-views", type=Path, default=None, help="folder to write every view's PNG into (seed, vessel, fill, view)"
+    )
     args = parser.parse_args(argv)
     started_on = machine()
 
@@ -168,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                 httpx.Client(base_url=gateway_url, timeout=120) as gw,
                 httpx.Client(base_url=vision_url, timeout=120) as vi,
             ):
-                rows += views_of_one_scene(gw, vi, seed, args.levels, args.views)
+                rows += views_of_one_scene(gw, vi, seed, args.levels, args.views, args.save_views)
     result: dict[str, Any] = {
         "levels": args.levels,
         "seeds": args.seeds,
