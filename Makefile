@@ -121,8 +121,8 @@ vision-level: vision-data
 
 # The paper's SDE + LVE on the level renders (docs/vision.md, "Method sde_lve"): ground-truth maps for the LVEs
 # (raster renders at the SDE's camera, minutes), the SDE continued from the shipped one, then the depth LVEs trained on
-# ground-truth maps and all three continued on the new SDE's maps; exported into the vision package (about 2 hours;
-# the time budgets, not the epochs, end most steps on this CPU).
+# ground-truth maps and all three continued on the new SDE's maps, depth_volume last for 24 epochs on a cosine
+# schedule; exported into the vision package (about 3 hours; time budgets, not epochs, end the other steps here).
 LEVEL_RENDERS := --data var/vision/level --data var/vision/level-cell --data var/vision/level-twin
 vision-paper: vision-data
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/lve-gt --count 2400 --seed 30000 --workers 2 \
@@ -142,7 +142,10 @@ vision-paper: vision-data
 		--epochs 30 --max-minutes 10
 	nice -n 10 $(PY) -m labpour.vision.train lve --variant depth_volume --loss relative --mirror $(LEVEL_RENDERS) \
 		--init var/vision/runs/lve-depth_volume/lve_depth_volume.pt --out var/vision/runs/lve-depth_volume-lr3e-4 \
-		--lr 3e-4 --epochs 30 --max-minutes 8 --export $(VISION_MODELS)
+		--lr 3e-4 --epochs 30 --max-minutes 8
+	nice -n 10 $(PY) -m labpour.vision.train lve --variant depth_volume --loss relative --mirror $(LEVEL_RENDERS) \
+		--init var/vision/runs/lve-depth_volume-lr3e-4/lve_depth_volume.pt --out var/vision/runs/lve-depth_volume-cos \
+		--lr 5e-4 --schedule cosine --epochs 24 --export $(VISION_MODELS)
 	nice -n 10 $(PY) -m labpour.vision.train lve --variant depth --loss relative --mirror $(LEVEL_RENDERS) \
 		--init var/vision/runs/lve-depth-gt/lve_depth.pt --out var/vision/runs/lve-depth \
 		--epochs 30 --max-minutes 8 --export $(VISION_MODELS)

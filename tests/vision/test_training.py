@@ -239,6 +239,7 @@ def test_lve_trains_on_level_sample_folders_from_the_sdes_own_maps(tmp_path, lev
     assert history[-1]["lr"] == pytest.approx(0.05e-3)
     after = json.loads((models / "manifest.json").read_text())
     assert after["sha256"]["lve_depth_volume"] != before["sha256"]["lve_depth_volume"]
+    assert after["version"] != before["version"]  # the answers' model_version names the new weights
     assert {k: v for k, v in after["sha256"].items() if k != "lve_depth_volume"} == {
         k: v for k, v in before["sha256"].items() if k != "lve_depth_volume"
     }

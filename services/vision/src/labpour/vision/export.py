@@ -134,12 +134,14 @@ def export_lve(lve: torch.nn.Module, variant: LVEVariant, path: Path) -> None:
 
 
 def replace_lve(models_dir: Path, lve: torch.nn.Module, variant: LVEVariant, metrics: dict[str, object]) -> Path:
-    """Write one retrained LVE variant into a models folder beside the others and update its manifest entry
-    (file, hash, held-out metrics and interval calibration); the SDE and the other variants stay as they are."""
+    """Write one retrained LVE variant into a models folder beside the others, update its manifest entry (file,
+    hash, held-out metrics and interval calibration) and give the folder a new version (answers name it); the SDE
+    and the other variants stay as they are."""
     path = models_dir / LVE_FILES[variant]
     export_lve(lve, variant, path)
     manifest_path = models_dir / MANIFEST_FILE
     manifest = json.loads(manifest_path.read_text())
+    manifest["version"] = time.strftime("%Y%m%d-%H%M")
     key = f"lve_{variant}"
     manifest["files"][key] = path.name
     manifest["sha256"][key] = _sha256(path)
