@@ -114,15 +114,21 @@ def lve_planes_of(masks: np.ndarray, depths: np.ndarray, lve_hw: tuple[int, ...]
     return np.stack([cv2.resize(p.astype(np.float32), size, interpolation=cv2.INTER_LINEAR) for p in planes])
 
 
+def read_manifest(models_dir: Path = MODELS_DIR) -> dict[str, Any]:
+    """A models folder's ``manifest.json`` (files, hashes, version, held-out metrics), without loading a model."""
+    manifest_path = Path(models_dir) / "manifest.json"
+    if not manifest_path.is_file():
+        raise FileNotFoundError(f"no exported models in {models_dir} (manifest.json missing)")
+    manifest: dict[str, Any] = json.loads(manifest_path.read_text())
+    return manifest
+
+
 class VolumeEstimator:
     """Loads the exported models once; ``estimate`` is thread-safe (ONNX Runtime sessions are)."""
 
     def __init__(self, models_dir: Path = MODELS_DIR, backend: str = "onnx", threads: int = 2) -> None:
         self.models_dir = Path(models_dir)
-        manifest_path = self.models_dir / "manifest.json"
-        if not manifest_path.is_file():
-            raise FileNotFoundError(f"no exported models in {self.models_dir} (manifest.json missing)")
-        self.manifest: dict[str, Any] = json.loads(manifest_path.read_text())
+        self.manifest: dict[str, Any] = read_manifest(self.models_dir)
         self.version = str(self.manifest["version"])
         self.input_hw = tuple(self.manifest["input_hw"])
         self.variants = [k.removeprefix("lve_") for k in self.manifest["files"] if k.startswith("lve_")]

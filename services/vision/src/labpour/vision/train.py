@@ -452,10 +452,10 @@ def _level_lve_arrays(root: Path, split: str, source: str, variant: str, cache: 
     from labpour.core.containers import get_container
     from labpour.vision.data import level_renders
     from labpour.vision.generate import vessel_volume_ml
-    from labpour.vision.inference import VolumeEstimator, lve_planes_of
+    from labpour.vision.inference import VolumeEstimator, lve_planes_of, read_manifest
     from labpour.vision.level import data as level_data
 
-    manifest = json.loads((models_dir / "manifest.json").read_text())
+    manifest = read_manifest(models_dir)
     maker = manifest["sha256"]["sde"] if source == "processed" else "ground-truth"
     stems = level_data.complete_stems(root, split)
     key = hashlib.sha1(json.dumps([maker, root.name, split, [s.name for s in stems]]).encode()).hexdigest()[:12]

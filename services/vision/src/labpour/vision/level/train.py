@@ -49,12 +49,11 @@ def jittered_pose(pose: CameraPose, rng: np.random.Generator, rotation_deg: floa
 def build_strips(folder: Path, split: str, cache: Path, copies: int, seed: int) -> dict[str, Any]:
     """Strips, true rows and metadata of a split (cached: recomputed only when the samples change)."""
     from labpour.core.containers import get_container
-    from labpour.vision.inference import VolumeEstimator
+    from labpour.vision.inference import VolumeEstimator, read_manifest
 
     stems = data.complete_stems(folder, split)
     rendered_with = data.folder_settings(folder)  # a folder rendered again another way must not reuse the strips
-    sde = VolumeEstimator()
-    sde_hash = sde.manifest["sha256"]["sde"]  # the strips carry its liquid probability: another SDE, other strips
+    sde_hash = read_manifest()["sha256"]["sde"]  # the strips carry its liquid probability: another SDE, other strips
     key = hashlib.sha1(
         json.dumps([STRIP_VERSION, folder.name, split, copies, seed, rendered_with, sde_hash, [s.name for s in stems]]).encode()
     ).hexdigest()[:12]
@@ -66,6 +65,7 @@ def build_strips(folder: Path, split: str, cache: Path, copies: int, seed: int) 
     xs, rows, metas = [], [], []
     from tqdm import tqdm
 
+    sde = VolumeEstimator()  # loaded only when the strips are not cached yet
     for stem in tqdm(stems, desc=f"strips {split}", unit="sample"):
         rgb, meta = data.read_sample(stem)
         container = get_container(meta["vessel"])
