@@ -12,7 +12,8 @@ vessel volume). Both services run on loopback ports, as deployed.
 
 ``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 5] [--views 4] [--save-views DIR]`` prints a table
 and writes ``bench/results/vision_level_twin.{md,json}`` (date, commit, machine); ``--save-views`` keeps every view's
-image, named by seed, vessel, fill and view, to look at the misreads.
+image, named by seed, vessel, fill and view, to look at the misreads, and beside it a JSON file of the reply's
+camera headers (pose, intrinsics, true volume) to read it again without the gateway.
 """
 
 from __future__ import annotations
@@ -121,7 +122,10 @@ def views_of_one_scene(
             if save_views is not None:  # to look at a misread: seed, vessel, fill, view
                 save_views.mkdir(parents=True, exist_ok=True)
                 for view, image in enumerate([shot, *others], 1):
-                    (save_views / f"seed{seed}-{vessel}-{volume:06.1f}ml-view{view}.png").write_bytes(image.content)
+                    stem = f"seed{seed}-{vessel}-{volume:06.1f}ml-view{view}"
+                    (save_views / f"{stem}.png").write_bytes(image.content)
+                    camera = {k: image.headers[k] for k in ("x-camera-pose", "x-intrinsics", "x-true-volume-ml")}
+                    (save_views / f"{stem}.json").write_text(json.dumps(camera))
             row = {
                 "seed": seed,
                 "object": name,
@@ -153,7 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--views", type=int, default=4, choices=range(1, 5), help="views per fill sent together (1-4)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument(
-        "--save-views", type=Path, default=None, help="folder to write every view's PNG into (seed, vessel, fill, view)"
+        "--save-views",
+        type=Path,
+        default=None,
+        help="folder to write every view's PNG and camera headers into (seed, vessel, fill, view)",
     )
     args = parser.parse_args(argv)
     started_on = machine()

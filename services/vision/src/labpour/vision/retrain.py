@@ -27,7 +27,7 @@ from labpour.vision import evaluate as evaluate_cli
 from labpour.vision import export as export_cli
 from labpour.vision import generate as generate_cli
 from labpour.vision import train as train_cli
-from labpour.vision.inference import MODELS_DIR
+from labpour.vision.inference import MODELS_DIR, read_manifest
 from labpour.vision.training.data import TRAIN_SIZE
 
 VARIANTS = ("depth", "depth_volume", "masks")
@@ -35,7 +35,7 @@ VARIANTS = ("depth", "depth_volume", "masks")
 
 def write_shipped_card(models_dir: Path, runs: Path, evaluation: Path, data: Path) -> None:
     """``MODEL_CARD.md`` beside the shipped weights: data, seeds, training time, held-out metrics."""
-    manifest = json.loads((models_dir / "manifest.json").read_text())
+    manifest = read_manifest(models_dir)
     lines = [
         "# Model card: LabPour vision models",
         "",

@@ -17,7 +17,6 @@ many rows, is returned flagged ``low_confidence`` with the reason.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +26,7 @@ import cv2
 import numpy as np
 
 from labpour.render.camera import CameraPose, Intrinsics
-from labpour.vision.inference import Segmentation
+from labpour.vision.inference import Segmentation, read_manifest
 from labpour.vision.level import strips
 from labpour.vision.level.reading import IntervalCalibration, read_rows, volume_and_interval
 
@@ -126,7 +125,7 @@ class LevelEstimator:
     def __init__(self, models_dir: Path, threads: int = 2) -> None:
         import onnxruntime as ort
 
-        manifest = json.loads((Path(models_dir) / "manifest.json").read_text())
+        manifest = read_manifest(models_dir)
         entry = manifest.get("level")
         if not entry:
             raise FileNotFoundError(f"no level model in {models_dir}/manifest.json")
