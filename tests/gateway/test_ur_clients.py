@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import socket
 import struct
 import time
@@ -267,6 +268,28 @@ def test_rtde_control_servo_and_speed(twin: LiveGateway, rtde: tuple[Any, Any, A
     eventually(lambda: abs(receive.getActualTCPSpeed()[2] - 0.02) < 1e-3, what="tool speed reached")
     assert control.speedStop(5.0)
     assert settled(twin)["tcp_pose"][2] > pose[2]
+    assert control.moveJ(q0, 1.0, 1.0)
+
+
+def test_rtde_control_servo_stream_survives_the_host_stalling_the_twin(twin: LiveGateway, rtde: tuple[Any, Any, Any]) -> None:
+    """A loaded host may stop the twin's process while a client streams servo targets. The twin then sees the
+    stream's latest target far ahead; it follows the stream there instead of jumping (a protective stop)."""
+    control, receive, _ = rtde
+    q0 = settled(twin)["joints"]
+    target = list(q0)
+    for i in range(1, 101):
+        t0 = control.initPeriod()
+        target[0] = q0[0] + 0.1 * i / 100
+        if i == 30:
+            twin.process.send_signal(signal.SIGSTOP)  # 60 periods of the stream (0.48 s) sent to a stopped twin
+        elif i == 90:
+            twin.process.send_signal(signal.SIGCONT)
+        assert control.servoJ(target, 0.5, 0.5, 0.008, 0.1, 300), i
+        control.waitPeriod(t0)
+    eventually(lambda: close(receive.getActualQ(), target, 1e-4), what="servoJ target reached after the stall")
+    robot = twin.state()["robot"]
+    assert robot["safety_mode"] == "NORMAL", robot["stop_reason"]
+    assert control.servoStop()
     assert control.moveJ(q0, 1.0, 1.0)
 
 

@@ -81,6 +81,13 @@ class PaceClock:
         if delay > 0.0005:
             time.sleep(delay)
 
+    def owed_sim_s(self, sim_t: float) -> float:
+        """Simulated seconds the twin is behind the wall clock at ``sim_t`` (0 when on time or unpaced): a host
+        that starved the twin's thread leaves it this far behind, and it runs unpaced until it has caught up."""
+        if self.speed_factor is None:
+            return 0.0
+        return max(0.0, (time.perf_counter() - self._anchor_wall) * self.speed_factor - (sim_t - self._anchor_sim))
+
 
 CollisionCheck = Callable[[np.ndarray], "str | None"]
 RegisterValue = int | float | bool

@@ -323,7 +323,11 @@ class RTDEControlProgram:
         r = self.robot
         while True:
             target, t = self.servo_target.copy(), self.servo_time
-            steps = max(1, round(t / CONTROL_PERIOD_S))
+            # A client streams targets on the wall clock. After the host stalled the twin, the latest target is as
+            # far ahead as the stream went meanwhile; reaching it in ``t`` would be a speed no client commanded, so
+            # it is reached over the time the twin owes instead (run unpaced: the arm is back on the stream's time).
+            duration = max(t, r.clock.owed_sim_s(r.sim_time))
+            steps = max(1, round(duration / CONTROL_PERIOD_S))
             q0 = r.q.copy()
             for i in range(1, steps + 1):
                 r.step_to(q0 + (target - q0) * (i / steps))
