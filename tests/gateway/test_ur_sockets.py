@@ -287,6 +287,21 @@ def test_realtime_interface_streams_fixed_packets(gateway: LiveGateway) -> None:
         assert values[94] == 7  # robot mode RUNNING
 
 
+def test_a_realtime_client_that_never_reads_the_stream_still_sends_programs(gateway: LiveGateway) -> None:
+    # ur_rtde's script client writes its control script to 30003 and never reads the 500 Hz stream. Once the
+    # kernel's buffers are full the twin must hold the connection and still run what comes on it.
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # small buffers fill in a fraction of a second
+        s.settimeout(5)
+        s.connect((gateway.ur_host, gateway.ports["realtime"]))
+        unread_until = time.monotonic() + 2.0  # the client's behaviour: 1000 packets, about 1.2 MB, not read
+        while time.monotonic() < unread_until:
+            time.sleep(0.1)
+        for on in (True, False):
+            s.sendall(f"set_standard_digital_out(6, {on})\n".encode())
+            eventually(lambda on=on: gateway.state()["robot"]["digital_out"][6] is on, what=f"output 6 {on}")
+
+
 def test_rtde_protocol_setup_and_not_found(gateway: LiveGateway) -> None:
     # The package types are the RTDE guide's character codes: 'V', 'v', 'O', 'I', 'S', 'U', 'P'.
     assert [

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import re
+import select
 import socket
 import socketserver
 import struct
@@ -147,8 +148,13 @@ class ScriptAccumulator:
 class ScriptStateHandler(socketserver.BaseRequestHandler):
     """30001/30002: version message on connect, robot state at 10 Hz, URScript text accepted.
 
-    Every message on a connection goes through ``send``, under one lock, so messages from the state
+    Every message on a connection goes through ``send`` to one writer thread, so messages from the state
     ticker, the program's runtime exceptions and the real-time writer never interleave.
+
+    The socket stays blocking: a timeout on it would make its file description non-blocking for the writer as
+    well (a ``dup`` shares it), and a client that reads slowly or never (ur_rtde's script client) would then
+    lose its connection to EAGAIN once the kernel's buffer fills, and with it every script it sends later. The
+    reader waits with ``select`` instead.
     """
 
     server: URServer
@@ -156,14 +162,15 @@ class ScriptStateHandler(socketserver.BaseRequestHandler):
     forward_messages = True  # the version message on connect, runtime exceptions and text messages of programs
 
     MAX_QUEUED = 64  # messages; a client that stops reading (ur_rtde's script client never reads) loses the oldest
+    # The kernel's send buffer, bounded: left to grow (to megabytes on loopback), a client that reads late would get
+    # seconds-old state; with 64 KiB (the kernel doubles it) it is a fifth of a second of real-time packets.
+    SEND_BUFFER_BYTES = 64 * 1024
 
     def setup(self) -> None:
         self.closed = threading.Event()
         self.queue: collections.deque[bytes] = collections.deque(maxlen=self.MAX_QUEUED)
         self.queued = threading.Condition()
-        # A blocking twin of the socket for the writer: the reader's 0.5 s timeout must not cut a message.
-        self.out = self.request.dup()
-        self.out.settimeout(None)
+        self.request.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.SEND_BUFFER_BYTES)
         threading.Thread(target=self.write_loop, daemon=True).start()
 
     def send(self, data: bytes) -> None:
@@ -182,11 +189,9 @@ class ScriptStateHandler(socketserver.BaseRequestHandler):
                     batch = b"".join(self.queue)
                     self.queue.clear()
                 if batch:
-                    self.out.sendall(batch)
-        except OSError:
+                    self.request.sendall(batch)  # blocks while the client does not read; the queue drops the oldest
+        except OSError:  # the connection is gone (socketserver's shutdown of it also ends a blocked sendall)
             self.closed.set()
-        finally:
-            self.out.close()
 
     def on_message(self, kind: str, text: str) -> None:
         self.send(program_message(kind, text))
@@ -206,13 +211,13 @@ class ScriptStateHandler(socketserver.BaseRequestHandler):
         threading.Thread(target=self.stream, daemon=True).start()
         acc = ScriptAccumulator()
         buffer = b""
-        sock.settimeout(0.5)
         try:
             while not self.closed.is_set() and not ctx.stopping.is_set():
                 try:
+                    readable, _, _ = select.select([sock], [], [], 0.5)
+                    if not readable:
+                        continue
                     chunk = sock.recv(65536)
-                except TimeoutError:
-                    continue
                 except OSError:
                     break
                 if not chunk:
