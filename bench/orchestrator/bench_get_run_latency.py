@@ -7,6 +7,8 @@ polled runs are change media (53 steps). The three targets take turns, ``--round
 ``--seconds`` each, so a change in the shared machine's load falls on all three alike. The load
 generator (``--load``) is wrk where it is installed (Debian's ``wrk``: C, one thread, one keep-alive
 connection per client, on 127.0.0.1), else a bare asyncio HTTP/1.1 keep-alive client in this process.
+With wrk, two more targets take their turns: the same views replayed by a bare ASGI app on the same server
+(``bench.orchestrator.http_floor``), the floor under any application code.
 On two cores the Python client saturates near 600 requests/s, far below the server, so its ratios say
 more about the client than about the server; the results file names the generator. ``--source DIR`` serves another
 checkout's orchestrator (e.g. an older commit, unpacked with ``git archive``) for a before/after.
@@ -40,6 +42,8 @@ from labpour.core.testing import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 TARGETS = ("/health", "GET /runs/{id}", "GET /runs/{id} + If-None-Match")
+# The same views replayed by a bare ASGI app on the same server (bench.orchestrator.http_floor): the server's floor.
+FLOOR_TARGETS = ("replayed view", "replayed view + If-None-Match")
 LOADS = {
     "wrk": "wrk (one thread, one keep-alive connection per client)",
     "python": "this process's asyncio client (one keep-alive connection per client)",
@@ -75,6 +79,33 @@ def start_orchestrator(state_dir: str, source: Path | None = None) -> tuple[subp
         time.sleep(0.1)
     proc.kill()
     raise SystemExit("orchestrator did not start")
+
+
+def start_floor(url: str, run_ids: list[str], folder: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """The bare replay server (bench.orchestrator.http_floor) with the orchestrator's answers for ``run_ids``."""
+    answers = {}
+    for run_id in run_ids:
+        reply = httpx.get(f"{url}/runs/{run_id}")
+        answers[f"/runs/{run_id}"] = {"headers": list(reply.headers.items()), "body": reply.text}
+    (folder / "answers.json").write_text(json.dumps(answers))
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bench.orchestrator.http_floor", str(port), str(folder / "answers.json")],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    floor = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{floor}/runs/{run_ids[0]}", timeout=1).status_code == 200:
+                return proc, floor
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    proc.kill()
+    raise SystemExit("the replay server did not start")
 
 
 def stock(url: str, runs: int) -> list[str]:
@@ -278,18 +309,21 @@ def wrk_round(url: str, requests: list[tuple[str, str]], clients: int, seconds: 
     tally.max_ms.append(float(found.group(7)) / 1000)
 
 
-def measure_with_wrk(url: str, run_ids: list[str], clients: int, seconds: float, rounds: int) -> dict[str, WrkTally]:
+def measure_with_wrk(
+    url: str, run_ids: list[str], clients: int, seconds: float, rounds: int, floor: str | None = None
+) -> dict[str, WrkTally]:
+    """The three targets in turn, ``rounds`` times; with ``floor`` (the replay server's URL) its two as well."""
     tags = {r: httpx.get(f"{url}/runs/{r}").headers.get("etag") for r in run_ids}
-    plans = {
-        TARGETS[0]: [("/health", "")],
-        TARGETS[1]: [(f"/runs/{r}", "") for r in run_ids],
-        TARGETS[2]: [(f"/runs/{r}", f"If-None-Match: {tags[r]}\r\n" if tags[r] else "") for r in run_ids],
-    }
-    tallies = {name: WrkTally() for name in TARGETS}
+    views = [(f"/runs/{r}", "") for r in run_ids]
+    conditional = [(f"/runs/{r}", f"If-None-Match: {tags[r]}\r\n" if tags[r] else "") for r in run_ids]
+    plans = {TARGETS[0]: (url, [("/health", "")]), TARGETS[1]: (url, views), TARGETS[2]: (url, conditional)}
+    if floor is not None:
+        plans |= {FLOOR_TARGETS[0]: (floor, views), FLOOR_TARGETS[1]: (floor, conditional)}
+    tallies = {name: WrkTally() for name in plans}
     with tempfile.TemporaryDirectory() as folder:
         for _ in range(rounds):
-            for name, requests in plans.items():
-                wrk_round(url, requests, clients, seconds, tallies[name], Path(folder))
+            for name, (target, requests) in plans.items():
+                wrk_round(target, requests, clients, seconds, tallies[name], Path(folder))
     tallies[TARGETS[1]].body_bytes = len(httpx.get(f"{url}/runs/{run_ids[0]}").content)
     return tallies
 
@@ -317,18 +351,23 @@ def main() -> None:
     results: dict[int, dict[str, Tally | WrkTally]] = {}
     with tempfile.TemporaryDirectory() as state_dir:
         proc, url = start_orchestrator(state_dir, args.source)
+        floor_proc, floor = None, None
         port = int(url.rsplit(":", 1)[1])
         try:
             ids = stock(url, args.runs)
             asyncio.run(measure(port, ids, 10, 0.5, 1))  # warm-up
+            if args.load == "wrk":
+                floor_proc, floor = start_floor(url, ids, Path(state_dir))
             for clients in counts:
                 if args.load == "wrk":
-                    results[clients] = dict(measure_with_wrk(url, ids, clients, args.seconds, args.rounds))
+                    results[clients] = dict(measure_with_wrk(url, ids, clients, args.seconds, args.rounds, floor))
                 else:
                     results[clients] = dict(asyncio.run(measure(port, ids, clients, args.seconds, args.rounds)))
         finally:
-            proc.terminate()
-            proc.wait(10)
+            for server in (proc, floor_proc):
+                if server is not None:
+                    server.terminate()
+                    server.wait(10)
     size = results[counts[0]][TARGETS[1]].body_bytes
     lines = [
         f"Orchestrator from {source_name(args)}; {args.runs} runs queued (engine off), "
@@ -336,6 +375,13 @@ def main() -> None:
         f"{args.rounds} × {args.seconds:g} s each; load from {LOADS[args.load]}.",
         "",
     ]
+    if args.load == "wrk":
+        lines += [
+            "The replayed rows are a bare ASGI app (`bench.orchestrator.http_floor`) on the same uvicorn, answering "
+            "the same paths with the orchestrator's recorded headers and bytes and no application code: the server's "
+            "own floor, and the most a 304 can gain over a 200 of these bytes on this server.",
+            "",
+        ]
     for clients, tallies in results.items():
         health, full, conditional = (tallies[t] for t in TARGETS)
         lines += [
@@ -343,13 +389,20 @@ def main() -> None:
             "",
             "| target | requests | per s | p50 ms | p99 ms | max ms | errors | bytes per answer |",
             "|---|---|---|---|---|---|---|---|",
-            *(tallies[t].line(t) for t in TARGETS),
+            *(tally.line(name) for name, tally in tallies.items()),
             "",
             f"- `GET /runs/{{id}}` = {full.rate / health.rate:.2f} × `/health`",
             f"- with `If-None-Match` (304) = {conditional.rate / full.rate:.2f} × the full response, "
             f"{conditional.rate / health.rate:.2f} × `/health`",
-            "",
         ]
+        if FLOOR_TARGETS[0] in tallies:
+            replayed, replayed_304 = (tallies[t] for t in FLOOR_TARGETS)
+            lines += [
+                f"- replayed: 304 = {replayed_304.rate / replayed.rate:.2f} × its 200; the orchestrator's 200 = "
+                f"{full.rate / replayed.rate:.2f} × the replayed 200, its 304 = {conditional.rate / replayed_304.rate:.2f} × "
+                "the replayed 304",
+            ]
+        lines.append("")
     text = "\n".join(lines)
     print(text)
     command = "python -m bench.orchestrator.bench_get_run_latency " + " ".join(sys.argv[1:])
