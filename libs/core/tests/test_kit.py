@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -131,7 +132,25 @@ def test_request_id_is_echoed_or_made(tmp_path):
     app, _ = make_app(tmp_path)
     with TestClient(app) as client:
         assert client.get("/health", headers={"X-Request-ID": "abc"}).headers["x-request-id"] == "abc"
-        assert len(client.get("/health").headers["x-request-id"]) == 32
+        made = {client.get("/health").headers["x-request-id"] for _ in range(200)}
+        assert len(made) == 200 and all(re.fullmatch(r"[0-9a-f]{32}", rid) for rid in made)
+
+
+def test_a_forked_child_makes_request_ids_of_its_own():
+    import os
+
+    from labpour.core.observability import new_request_id
+
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: its first id, then out without running the parent's cleanup
+        os.write(write, new_request_id().encode())
+        os._exit(0)
+    os.close(write)
+    child_id = os.read(read, 64).decode()
+    os.waitpid(pid, 0)
+    os.close(read)
+    assert re.fullmatch(r"[0-9a-f]{32}", child_id) and child_id != new_request_id()
 
 
 def test_mutations_need_a_token_when_tokens_are_configured(tmp_path):
@@ -180,3 +199,33 @@ def test_settings_read_tokens_from_env(monkeypatch):
     assert ServiceSettings().auth_tokens == ["a", "b"]
     monkeypatch.setenv("LABPOUR_AUTH_TOKENS", '["c"]')
     assert ServiceSettings().auth_tokens == ["c"]
+
+
+def test_a_served_app_freezes_what_its_startup_built_and_still_collects_what_comes_after(tmp_path):
+    import gc
+    import weakref
+
+    from labpour.core.serve import freeze_after_startup
+
+    app, _ = make_app(tmp_path)
+    freeze_after_startup(app)
+    gc.unfreeze()
+    try:
+        assert gc.get_freeze_count() == 0
+        with TestClient(app) as client:
+            frozen = gc.get_freeze_count()
+            assert frozen > 10_000  # the framework and the app, moved out of the collector's walk
+            assert client.get("/health").status_code == 200
+
+            class Node:
+                pass
+
+            a, b = Node(), Node()
+            a.other, b.other = b, a  # a cycle made after start-up: only the collector frees it
+            dead = weakref.ref(a)
+            del a, b
+            gc.collect()
+            assert dead() is None
+            assert gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()

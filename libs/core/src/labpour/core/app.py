@@ -18,6 +18,7 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, FastAPI, Request, Response
 from fastapi.responses import JSONResponse
+from fastapi.telemetry import TelemetryConfig
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 
@@ -128,7 +129,12 @@ def create_app(
                 app.state.idempotency = None
             log.info("stopped")
 
-    app = FastAPI(title=f"LabPour {name}", version=version, description=description, lifespan=kit_lifespan)
+    # The kit's own metrics and logs serve; FastAPI's OpenTelemetry bridge, with no provider configured, still
+    # looked the global providers up on every request.
+    no_telemetry: TelemetryConfig = {"tracing": False, "metrics": False, "logs": False}
+    app = FastAPI(
+        title=f"LabPour {name}", version=version, description=description, lifespan=kit_lifespan, telemetry=no_telemetry
+    )
     app.state.settings = settings
     app.state.service_name = name
     app.state.metrics = ServiceMetrics(name)

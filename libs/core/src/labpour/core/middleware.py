@@ -54,8 +54,9 @@ def request_id_header(request_id: str) -> tuple[bytes, bytes]:
 
 def record_request(metrics: ServiceMetrics, route: str, method: str, path: str, status: int, elapsed: float) -> None:
     """Count and time one request under its route template; log one line for it (not for /health, /metrics)."""
-    metrics.requests.labels(route, method, str(status)).inc()
-    metrics.latency.labels(route, method).observe(elapsed)
+    requests, latency = metrics.request_series(route, method, status)
+    requests.inc()
+    latency.observe(elapsed)
     if route not in ("/health", "/metrics"):
         log.info("request", extra={"method": method, "path": path, "status": status, "duration_ms": round(elapsed * 1000, 2)})
 

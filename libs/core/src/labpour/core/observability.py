@@ -10,9 +10,10 @@ from __future__ import annotations
 import contextvars
 import json
 import logging
+import os
+import random
 import sys
 import time
-import uuid
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
@@ -23,8 +24,16 @@ request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("lab
 _STD_ATTRS = set(vars(logging.LogRecord("", 0, "", 0, "", (), None))) | {"message", "asctime"}
 
 
+# Request ids need to be unique, not unpredictable: 128 bits from a generator seeded once from the OS (and
+# again in a forked child) cost a fraction of a microsecond, where uuid4's read of os.urandom cost about 10 µs
+# a request here, the largest single cost of a 304.
+_request_ids = random.Random(os.urandom(32))
+os.register_at_fork(after_in_child=lambda: _request_ids.seed(os.urandom(32)))
+
+
 def new_request_id() -> str:
-    return uuid.uuid4().hex
+    """32 hex digits (128 random bits), as uuid4's hex had."""
+    return f"{_request_ids.getrandbits(128):032x}"
 
 
 class JsonFormatter(logging.Formatter):
@@ -88,6 +97,19 @@ class ServiceMetrics:
             registry=self.registry,
             buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30),
         )
+
+        # Each (route, method, status)'s counter and histogram series, bound once: prometheus_client's labels()
+        # validates and hashes the label values and takes a lock on every call. Bounded by the route templates.
+        self._request_series: dict[tuple[str, str, int], tuple[Counter, Histogram]] = {}
+
+    def request_series(self, route: str, method: str, status: int) -> tuple[Counter, Histogram]:
+        """The request counter's and latency histogram's series for one route template, method and status."""
+        key = (route, method, status)
+        series = self._request_series.get(key)
+        if series is None:
+            series = (self.requests.labels(route, method, str(status)), self.latency.labels(route, method))
+            self._request_series[key] = series
+        return series
 
     def counter(self, name: str, doc: str, labels: tuple[str, ...] = ()) -> Counter:
         return Counter(name, doc, list(labels), registry=self.registry)
