@@ -226,6 +226,6 @@ def test_a_served_app_freezes_what_its_startup_built_and_still_collects_what_com
             del a, b
             gc.collect()
             assert dead() is None
-            assert gc.get_freeze_count() == frozen
+            assert gc.get_freeze_count() <= frozen  # nothing frozen after start-up (freed ones leave the count)
     finally:
         gc.unfreeze()
