@@ -44,6 +44,15 @@ ROOT = Path(__file__).resolve().parents[2]
 TARGETS = ("/health", "GET /runs/{id}", "GET /runs/{id} + If-None-Match")
 # The same views replayed by a bare ASGI app on the same server (bench.orchestrator.http_floor): the server's floor.
 FLOOR_TARGETS = ("replayed view", "replayed view + If-None-Match")
+# The flask the polled runs work on, entered by hand (PUT /inventory/flask_1).
+FLASK = {
+    "kind": "flask",
+    "container": "Cell_Flask_160mL",
+    "location": "incubator_shelf_1",
+    "contents": "cells",
+    "volume_ml": 50.0,
+    "capped": True,
+}
 LOADS = {
     "wrk": "wrk (one thread, one keep-alive connection per client)",
     "python": "this process's asyncio client (one keep-alive connection per client)",
@@ -69,16 +78,22 @@ def start_orchestrator(state_dir: str, source: Path | None = None) -> tuple[subp
         stderr=subprocess.DEVNULL,
     )
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
+    wait_until_ok(proc, url + "/ready", 60, "orchestrator did not start")
+    return proc, url
+
+
+def wait_until_ok(proc: subprocess.Popen[bytes], url: str, timeout_s: float, failure: str) -> None:
+    """Poll ``url`` until it answers 200; past ``timeout_s``, kill ``proc`` and exit with ``failure``."""
+    deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         try:
-            if httpx.get(url + "/ready", timeout=1).status_code == 200:
-                return proc, url
+            if httpx.get(url, timeout=1).status_code == 200:
+                return
         except httpx.HTTPError:
             pass
         time.sleep(0.1)
     proc.kill()
-    raise SystemExit("orchestrator did not start")
+    raise SystemExit(failure)
 
 
 def start_floor(url: str, run_ids: list[str], folder: Path) -> tuple[subprocess.Popen[bytes], str]:
@@ -96,30 +111,14 @@ def start_floor(url: str, run_ids: list[str], folder: Path) -> tuple[subprocess.
         stderr=subprocess.DEVNULL,
     )
     floor = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{floor}/runs/{run_ids[0]}", timeout=1).status_code == 200:
-                return proc, floor
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    proc.kill()
-    raise SystemExit("the replay server did not start")
+    wait_until_ok(proc, f"{floor}/runs/{run_ids[0]}", 30, "the replay server did not start")
+    return proc, floor
 
 
 def stock(url: str, runs: int) -> list[str]:
     """Enter a flask and queue ``runs`` runs, half change media; return the change-media runs."""
-    flask = {
-        "kind": "flask",
-        "container": "Cell_Flask_160mL",
-        "location": "incubator_shelf_1",
-        "contents": "cells",
-        "volume_ml": 50.0,
-        "capped": True,
-    }
     with httpx.Client(base_url=url, timeout=10) as client:
-        client.put("/inventory/flask_1", json=flask).raise_for_status()
+        client.put("/inventory/flask_1", json=FLASK).raise_for_status()
         ids = []
         for i in range(runs):
             reply = client.post("/runs", json={"workflow": "change-media" if i % 2 else "analyze-growth"})

@@ -22,18 +22,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from bench.orchestrator.bench_get_run_latency import FLASK
 from bench.results import write_markdown
 from labpour.core.provenance import machine
 
 ROOT = Path(__file__).resolve().parents[2]
-FLASK = {
-    "kind": "flask",
-    "container": "Cell_Flask_160mL",
-    "location": "incubator_shelf_1",
-    "contents": "cells",
-    "volume_ml": 50.0,
-    "capped": True,
-}
 
 
 def worker(requests: int) -> dict[str, float]:

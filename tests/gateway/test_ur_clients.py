@@ -9,7 +9,7 @@ import signal
 import socket
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -237,15 +237,25 @@ def test_rtde_control_asynchronous_move_reports_progress_and_stops(twin: LiveGat
     assert control.moveJ(start["joints"], 1.0, 1.0)
 
 
-def test_rtde_control_servo_and_speed(twin: LiveGateway, rtde: tuple[Any, Any, Any]) -> None:
-    control, receive, _ = rtde
-    q0 = settled(twin)["joints"]
+def servo_j_ramp(
+    control: Any, twin: LiveGateway, q0: list[float], before_period: Callable[[int], None] = lambda i: None
+) -> list[float]:
+    """Joint 0 ramped 0.1 rad over 100 servoJ periods of 8 ms, as a client streams them; ``before_period(i)``
+    runs before the i-th target is sent. Returns the last target."""
     target = list(q0)
     for i in range(1, 101):
         t0 = control.initPeriod()
         target[0] = q0[0] + 0.1 * i / 100
+        before_period(i)
         assert control.servoJ(target, 0.5, 0.5, 0.008, 0.1, 300), (i, twin.state()["robot"])
         control.waitPeriod(t0)
+    return target
+
+
+def test_rtde_control_servo_and_speed(twin: LiveGateway, rtde: tuple[Any, Any, Any]) -> None:
+    control, receive, _ = rtde
+    q0 = settled(twin)["joints"]
+    target = servo_j_ramp(control, twin, q0)
     eventually(lambda: close(receive.getActualQ(), target, 1e-4), what="servoJ target reached")
     assert control.servoStop()
 
@@ -276,16 +286,14 @@ def test_rtde_control_servo_stream_survives_the_host_stalling_the_twin(twin: Liv
     stream's latest target far ahead; it follows the stream there instead of jumping (a protective stop)."""
     control, receive, _ = rtde
     q0 = settled(twin)["joints"]
-    target = list(q0)
-    for i in range(1, 101):
-        t0 = control.initPeriod()
-        target[0] = q0[0] + 0.1 * i / 100
+
+    def stall(i: int) -> None:
         if i == 30:
             twin.process.send_signal(signal.SIGSTOP)  # 60 periods of the stream (0.48 s) sent to a stopped twin
         elif i == 90:
             twin.process.send_signal(signal.SIGCONT)
-        assert control.servoJ(target, 0.5, 0.5, 0.008, 0.1, 300), i
-        control.waitPeriod(t0)
+
+    target = servo_j_ramp(control, twin, q0, stall)
     eventually(lambda: close(receive.getActualQ(), target, 1e-4), what="servoJ target reached after the stall")
     robot = twin.state()["robot"]
     assert robot["safety_mode"] == "NORMAL", robot["stop_reason"]

@@ -294,9 +294,7 @@ def test_a_realtime_client_that_never_reads_the_stream_still_sends_programs(gate
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # small buffers fill in a fraction of a second
         s.settimeout(5)
         s.connect((gateway.ur_host, gateway.ports["realtime"]))
-        unread_until = time.monotonic() + 2.0  # the client's behaviour: 1000 packets, about 1.2 MB, not read
-        while time.monotonic() < unread_until:
-            time.sleep(0.1)
+        time.sleep(2.0)  # the client's behaviour, not a wait for a condition: 1000 packets, about 1.2 MB, not read
         for on in (True, False):
             s.sendall(f"set_standard_digital_out(6, {on})\n".encode())
             eventually(lambda on=on: gateway.state()["robot"]["digital_out"][6] is on, what=f"output 6 {on}")
