@@ -24,9 +24,8 @@ request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("lab
 _STD_ATTRS = set(vars(logging.LogRecord("", 0, "", 0, "", (), None))) | {"message", "asctime"}
 
 
-# Request ids need to be unique, not unpredictable: 128 bits from a generator seeded once from the OS (and
-# again in a forked child) cost a fraction of a microsecond, where uuid4's read of os.urandom cost about 10 µs
-# a request here, the largest single cost of a 304.
+# Request ids need to be unique, not unpredictable: 128 bits from a generator seeded once from the OS (and again
+# in a forked child) spare every request the system call of uuid4's os.urandom, the largest single cost of a 304.
 _request_ids = random.Random(os.urandom(32))
 os.register_at_fork(after_in_child=lambda: _request_ids.seed(os.urandom(32)))
 

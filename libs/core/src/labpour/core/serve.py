@@ -16,9 +16,9 @@ from labpour.core.settings import ServiceSettings
 def freeze_after_startup(app: FastAPI) -> None:
     """Once the app's lifespan has started, move every object alive then out of the cyclic collector's reach.
 
-    What start-up builds (the framework, the models, the stores: about a million objects) lives as long as the
-    process, yet each full collection walked all of it: about 100 ms with the event loop stopped, every few
-    seconds under load, the tail of a busy route's latency. Frozen objects are still freed by reference counting;
+    What start-up builds (the framework, the models, the stores) lives as long as the process, yet each full
+    collection would walk all of it with the event loop stopped: the tail of a busy route's latency (measured in
+    bench/results/orchestrator-get-run*.md). Frozen objects are still freed by reference counting;
     only cycles among them are left uncollected. For a serving process only: tests build many apps in one process.
     """
     started = app.router.lifespan_context
