@@ -170,6 +170,6 @@ def test_only_a_route_whose_checks_it_applies_can_be_registered(tmp_path):
     ):
         with pytest.raises(ValueError, match=reason):
             add_conditional_get(app, path, lambda name: None)
-    assert app.state.conditional_gets == []
+    assert app.state.conditional_gets.routes == []
     with TestClient(app) as client:
         assert client.get("/guarded/x", headers={IF_NONE_MATCH: "*"}).status_code == 401

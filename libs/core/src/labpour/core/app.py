@@ -5,7 +5,7 @@
 reasons), ``/metrics`` (Prometheus text), problem+json errors, request ids and JSON logs,
 bearer auth on mutating routes, ``Idempotency-Key`` replay and a request body limit; and, for the
 routes a service registers with ``labpour.core.conditional.add_conditional_get``, 304s answered
-before the kit's middleware and the routing.
+before anything else in the app (:class:`KitApp`).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 
 from labpour.core.auth import require_token_for_mutations
-from labpour.core.conditional import ConditionalGets, ConditionalRoute
+from labpour.core.conditional import ConditionalGets
 from labpour.core.idempotency import IdempotencyStore
-from labpour.core.middleware import KitMiddleware
+from labpour.core.middleware import KitMiddleware, Receive, Scope, Send
 from labpour.core.observability import ServiceMetrics, configure_logging
 from labpour.core.problems import PROBLEM_MEDIA_TYPE, Problem, install_problem_handlers
 from labpour.core.settings import ServiceSettings
@@ -92,6 +92,20 @@ class Readiness(BaseModel):
     reasons: list[str] = []
 
 
+class KitApp(FastAPI):
+    """FastAPI whose registered conditional GETs (:class:`ConditionalGets`) are answered first.
+
+    Starlette's and FastAPI's own layers around the middleware (the 500 page, the body limit) cost as much as
+    such a 304 itself; what the fast path answers needs none of them (see :class:`ConditionalGets`)."""
+
+    conditional_gets: ConditionalGets
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET" and await self.conditional_gets.answer(scope, send):
+            return
+        await super().__call__(scope, receive, send)
+
+
 def create_app(
     *,
     name: str,
@@ -132,16 +146,13 @@ def create_app(
     # The kit's own metrics and logs serve; FastAPI's OpenTelemetry bridge, with no provider configured, still
     # looked the global providers up on every request.
     no_telemetry: TelemetryConfig = {"tracing": False, "metrics": False, "logs": False}
-    app = FastAPI(
-        title=f"LabPour {name}", version=version, description=description, lifespan=kit_lifespan, telemetry=no_telemetry
-    )
+    app = KitApp(title=f"LabPour {name}", version=version, description=description, lifespan=kit_lifespan, telemetry=no_telemetry)
     app.state.settings = settings
     app.state.service_name = name
     app.state.metrics = ServiceMetrics(name)
     app.state.idempotency = None
     app.state.readiness = list(readiness)
-    conditional_gets: list[ConditionalRoute] = []
-    app.state.conditional_gets = conditional_gets
+    app.conditional_gets = app.state.conditional_gets = ConditionalGets(metrics=app.state.metrics, settings=settings)
     install_problem_handlers(app)
 
     @app.get("/health", tags=["kit"], response_model=Health, summary="Liveness: answers while the process serves")
@@ -183,6 +194,4 @@ def create_app(
         max_body_bytes=settings.max_body_bytes,
         idempotency=lambda: app.state.idempotency,
     )
-    # Added last, so outside the kit's middleware: only Starlette's and FastAPI's error layers are outside it.
-    app.add_middleware(ConditionalGets, routes=conditional_gets, metrics=app.state.metrics, settings=settings)
     return app

@@ -26,7 +26,7 @@ from starlette.convertors import StringConvertor
 from starlette.routing import Match
 
 from labpour.core.auth import request_authorized, require_token_for_mutations
-from labpour.core.middleware import ASGIApp, Receive, Scope, Send, record_request, request_id_header, request_id_of
+from labpour.core.middleware import Scope, Send, record_request, request_id_header, request_id_of
 from labpour.core.observability import REQUEST_ID_HEADER, ServiceMetrics, request_id_var
 from labpour.core.settings import ServiceSettings
 
@@ -91,10 +91,10 @@ class ConditionalRoute:
 
 class ConditionalGets:
     """Answers ``GET`` with ``If-None-Match`` on a registered route with 304 when the service's lookup
-    says the tag is current, before the kit's middleware and FastAPI's routing.
+    says the tag is current, before anything else in the app runs (:class:`labpour.core.app.KitApp`
+    asks it first).
 
-    It is the outermost of the kit's middleware (only Starlette's and FastAPI's error layers are
-    outside it). It answers a request only when all of these hold, and passes every other request on
+    It answers a request only when all of these hold, and leaves every other request to the app
     unchanged: method GET; no query string and no ``root_path``; one ``If-None-Match`` field and none
     of If-Match, If-Unmodified-Since, If-Modified-Since, If-Range, Range, Content-Length or
     Transfer-Encoding; the path matches a registered route's regex; the kit's auth policy
@@ -111,25 +111,23 @@ class ConditionalGets:
       only); the request id is taken or made, echoed and set for the log line, and the request is
       counted, timed and logged under the route's template, by the kit's own functions
       (:mod:`labpour.core.middleware`);
-    - error handling: it answers no error; a lookup that raises leaves the request to the route.
+    - Starlette's and FastAPI's outer layers (the 500 page, the body limit): it answers no error; a
+      lookup that raises leaves the request to the app, and a send that raises (the client gone) reaches
+      the server as it would through those layers, which re-raise it once a response has started.
 
     The 304 carries what the route's 304 carries: ``ETag``, ``Cache-Control: no-cache`` and
     ``X-Request-ID`` (the server adds ``Date``).
     """
 
-    def __init__(self, app: ASGIApp, *, routes: list[ConditionalRoute], metrics: ServiceMetrics, settings: ServiceSettings):
-        self.app = app
-        self.routes = routes  # the app's list: add_conditional_get appends to it
+    def __init__(self, *, metrics: ServiceMetrics, settings: ServiceSettings) -> None:
+        self.routes: list[ConditionalRoute] = []  # add_conditional_get appends to it
         self.metrics = metrics
         self.settings = settings
 
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and scope["method"] == "GET" and self.routes and await self._not_modified(scope, send):
-            return
-        await self.app(scope, receive, send)
-
-    async def _not_modified(self, scope: Scope, send: Send) -> bool:
+    async def answer(self, scope: Scope, send: Send) -> bool:
         """Answer 304 and return True, or return False having sent nothing."""
+        if not self.routes:
+            return False
         started = time.perf_counter()
         if scope.get("query_string") or scope.get("root_path"):
             return False
@@ -162,7 +160,7 @@ class ConditionalGets:
         except Exception:
             log.exception("conditional GET lookup failed; the route answers", extra={"path": path})
             return False
-        if etag is None or not none_match(if_none_match, etag):
+        if etag is None or (if_none_match != etag and not none_match(if_none_match, etag)):
             return False
         request_id = request_id_of(presented_id)
         token = request_id_var.set(request_id)
@@ -219,5 +217,5 @@ def add_conditional_get(app: FastAPI, path: str, current_etag: CurrentETag) -> N
             raise ValueError(f"GET {path} also matches {other}, a route before it")
         if earlier.matches(dict(probe))[0] == Match.FULL:
             raise ValueError(f"GET {path}: the route {other} before it takes its requests")
-    entries: list[ConditionalRoute] = app.state.conditional_gets
-    entries.append(ConditionalRoute(path, pattern, current_etag))
+    conditional_gets: ConditionalGets = app.state.conditional_gets
+    conditional_gets.routes.append(ConditionalRoute(path, pattern, current_etag))

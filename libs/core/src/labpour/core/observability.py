@@ -7,16 +7,22 @@ and is forwarded by the typed clients so one LIMS request can be followed throug
 
 from __future__ import annotations
 
+import bisect
 import contextvars
 import json
 import logging
 import os
 import random
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client.core import CounterMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.registry import Collector
+from prometheus_client.samples import Sample
 
 REQUEST_ID_HEADER = "X-Request-ID"
 request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("labpour_request_id", default=None)
@@ -74,6 +80,62 @@ def configure_logging(service: str, level: str = "INFO") -> None:
     logging.getLogger("uvicorn.access").setLevel(logging.WARNING)
 
 
+LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+
+
+class HttpRequestMetrics(Collector):
+    """The kit's two series of every HTTP request, as one Prometheus collector: ``labpour_http_requests_total``
+    (by route template, method and status) and ``labpour_http_request_duration_seconds`` (a histogram by route
+    template and method), exposed as prometheus_client's ``Counter`` and ``Histogram`` expose them, ``_created``
+    included.
+
+    Every request is recorded, so recording is the hot path's: one lock and one bisect, where a bound ``Counter``
+    and ``Histogram`` take a lock per value and walk the buckets in Python. The series are bounded by the route
+    templates.
+    """
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self._lock = threading.Lock()
+        # (route, method, status) -> [count, created]; (route, method) -> [per-bucket counts..., +Inf count, sum, created]
+        self._requests: dict[tuple[str, str, int], list[float]] = {}
+        self._latency: dict[tuple[str, str], list[float]] = {}
+        registry.register(self)
+
+    def record(self, route: str, method: str, status: int, seconds: float) -> None:
+        with self._lock:
+            count = self._requests.get((route, method, status))
+            if count is None:
+                count = self._requests[(route, method, status)] = [0.0, time.time()]
+            count[0] += 1
+            latency = self._latency.get((route, method))
+            if latency is None:
+                latency = self._latency[(route, method)] = [0.0] * (len(LATENCY_BUCKETS_S) + 2) + [time.time()]
+            latency[bisect.bisect_left(LATENCY_BUCKETS_S, seconds)] += 1  # le: the first bound >= seconds
+            latency[-2] += seconds
+
+    def collect(self) -> Iterator[Metric]:
+        with self._lock:
+            requests = {key: list(value) for key, value in self._requests.items()}
+            latency = {key: list(value) for key, value in self._latency.items()}
+        total = CounterMetricFamily(
+            "labpour_http_requests", "HTTP requests by route, method and status.", labels=["route", "method", "status"]
+        )
+        for (route, method, status), (count, created) in requests.items():
+            total.add_metric([route, method, str(status)], count, created=created)
+        yield total
+        name = "labpour_http_request_duration_seconds"
+        histogram = HistogramMetricFamily(name, "HTTP request latency by route and method.", labels=["route", "method"])
+        bounds = [*(str(bound) for bound in LATENCY_BUCKETS_S), "+Inf"]
+        for (route, method), values in latency.items():
+            cumulative, buckets = 0.0, []
+            for bound, count in zip(bounds, values[: len(bounds)], strict=True):
+                cumulative += count
+                buckets.append((bound, cumulative))
+            histogram.add_metric([route, method], buckets, sum_value=values[-2])
+            histogram.samples.append(Sample(f"{name}_created", {"route": route, "method": method}, values[-1]))
+        yield histogram
+
+
 class ServiceMetrics:
     """A registry per app (so several apps can live in one test process) and its HTTP metrics.
 
@@ -83,32 +145,7 @@ class ServiceMetrics:
     def __init__(self, service: str) -> None:
         self.service = service
         self.registry = CollectorRegistry()
-        self.requests = Counter(
-            "labpour_http_requests_total",
-            "HTTP requests by route, method and status.",
-            ["route", "method", "status"],
-            registry=self.registry,
-        )
-        self.latency = Histogram(
-            "labpour_http_request_duration_seconds",
-            "HTTP request latency by route and method.",
-            ["route", "method"],
-            registry=self.registry,
-            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30),
-        )
-
-        # Each (route, method, status)'s counter and histogram series, bound once: prometheus_client's labels()
-        # validates and hashes the label values and takes a lock on every call. Bounded by the route templates.
-        self._request_series: dict[tuple[str, str, int], tuple[Counter, Histogram]] = {}
-
-    def request_series(self, route: str, method: str, status: int) -> tuple[Counter, Histogram]:
-        """The request counter's and latency histogram's series for one route template, method and status."""
-        key = (route, method, status)
-        series = self._request_series.get(key)
-        if series is None:
-            series = (self.requests.labels(route, method, str(status)), self.latency.labels(route, method))
-            self._request_series[key] = series
-        return series
+        self.requests = HttpRequestMetrics(self.registry)
 
     def counter(self, name: str, doc: str, labels: tuple[str, ...] = ()) -> Counter:
         return Counter(name, doc, list(labels), registry=self.registry)
