@@ -316,9 +316,9 @@ def test_the_sde_fine_tunes_on_level_renders_and_its_new_maps_feed_the_lve(tmp_p
 
 @pytest.mark.sim  # renders with Mitsuba
 def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path, level_folder):
-    """``labpour.vision.level.train --members 2``: a checkpoint per member (``--member 1`` trains that one alone; the
-    next run trains the other and a third resumes both), and one ``level.onnx`` whose logits are the members' mean,
-    which the served level estimator loads."""
+    """``labpour.vision.level.train --members 2``: the strips cached once (``--prepare-only``), a checkpoint per member
+    (``--member 1`` trains that one alone; the next run trains the other and a third resumes both), and one
+    ``level.onnx`` whose logits are the members' mean, which the served level estimator loads."""
     import onnxruntime as ort
 
     from labpour.vision.level import strips
@@ -330,8 +330,12 @@ def test_level_reader_trains_an_ensemble_resumes_and_exports_one_model(tmp_path,
     train = [sys.executable, "-m", "labpour.vision.level.train", "--data", str(data), "--out", str(run), "--members", "2"]
     train += ["--no-liquid-probability", "--column-stem", "--calibrate-on", "level-small"]  # as make vision-level
     options = LevelOptions(liquid_probability=False, column_stem=True)
+    subprocess.run([*train, "--prepare-only"], check=True, capture_output=True)
+    caches = {path.name: path.stat().st_mtime_ns for path in run.glob("strips-*.npz")}
+    assert len(caches) == 2 and not list(run.glob("member-*")) and not list(run.glob("*.partial.npz"))
     subprocess.run([*train, "--epochs", "1", "--batch-size", "8", "--member", "1"], check=True, capture_output=True)
     assert (run / "member-1" / "checkpoint.pt").is_file() and not (run / "member-0").exists()
+    assert {path.name: path.stat().st_mtime_ns for path in run.glob("strips-*.npz")} == caches  # read, not rebuilt
     subprocess.run([*train, "--epochs", "1", "--batch-size", "8"], check=True, capture_output=True)
     assert (run / "member-0" / "checkpoint.pt").is_file()
     out = subprocess.run(

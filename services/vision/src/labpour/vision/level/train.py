@@ -15,6 +15,7 @@ import argparse
 import hashlib
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -85,7 +86,9 @@ def build_strips(folder: Path, split: str, cache: Path, copies: int, seed: int) 
             )
     x, row = np.stack(xs).astype(np.float16), np.array(rows, np.float32)
     cache.mkdir(parents=True, exist_ok=True)
-    np.savez(path, x=x, row=row, metas=json.dumps(metas))
+    partial = path.with_suffix(f".{os.getpid()}.partial.npz")  # renamed whole: a reader never sees half a cache
+    np.savez(partial, x=x, row=row, metas=json.dumps(metas))
+    os.replace(partial, path)
     return {"x": x, "row": row, "metas": metas}
 
 
@@ -378,6 +381,11 @@ def main(argv: list[str] | None = None) -> int:
         "--member then finds them trained, and reports and exports the ensemble)",
     )
     parser.add_argument(
+        "--prepare-only",
+        action="store_true",
+        help="build and cache the strips, then stop (before --member processes that would each build them)",
+    )
+    parser.add_argument(
         "--no-liquid-probability", action="store_true", help="the model does not read the SDE's liquid probability"
     )
     parser.add_argument(
@@ -411,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     held_out = ", ".join(f"{name} {len(part['x'])}" for name, part in tests.items())
     print(f"train strips {len(train_set['x'])}, held-out {held_out}", flush=True)
 
+    if args.prepare_only:
+        return 0
     if args.member is not None:
         train_member(args, args.member, run / f"member-{args.member}", train_set, test_set)
         return 0
