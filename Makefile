@@ -105,7 +105,7 @@ vision-retrain: venv
 # The level reader's renders (600 views of the catalogue, 1,000 from the cell camera's mount and 200 from its
 # two sides of the media bottle and flask at the twin's 8 spp: about 40 min on two cores shared with other work,
 # each folder's generate_summary.json says how long; resumable),
-# then its training and export (about 15-20 min).
+# then its training and export (under 20 min: the three members side by side).
 vision-data: venv
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level --count 600 --workers 2
 	nice -n 10 $(PY) -m labpour.vision.level.data --out var/vision/level-cell --count 1000 --seed 9000 --workers 2 \
@@ -114,10 +114,13 @@ vision-data: venv
 		--spp 8 --vessels Gibco_500mL,Cell_Flask_160mL --elevation-deg 42,48 --distance-m 0.27,0.33 \
 		--azimuth-deg "160,200;250,290"
 
+LEVEL_TRAIN := $(PY) -m labpour.vision.level.train --data var/vision/level var/vision/level-cell var/vision/level-twin \
+	--out var/vision/runs/level --epochs 30 --members 3 --no-liquid-probability --column-stem --calibrate-on level-cell
+# The strips once, then one process per member (one thread each: the reader is small), then the ensemble.
 vision-level: vision-data
-	nice -n 10 $(PY) -m labpour.vision.level.train --data var/vision/level var/vision/level-cell var/vision/level-twin \
-		--out var/vision/runs/level --epochs 30 --members 3 --no-liquid-probability --column-stem --calibrate-on level-cell \
-		--export $(VISION_MODELS)
+	nice -n 10 $(LEVEL_TRAIN) --prepare-only
+	for member in 0 1 2; do nice -n 10 $(LEVEL_TRAIN) --member $$member --threads 1 & done; wait
+	nice -n 10 $(LEVEL_TRAIN) --export $(VISION_MODELS)
 
 # The paper's SDE + LVE on the level renders (docs/vision.md, "Method sde_lve"): ground-truth maps for the LVEs
 # (raster renders at the SDE's camera, minutes), the SDE continued from the shipped one, then the depth LVEs trained on
