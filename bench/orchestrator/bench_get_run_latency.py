@@ -39,20 +39,12 @@ from bench.orchestrator.common import source_name
 from bench.results import write_markdown
 from labpour.core.provenance import machine
 from labpour.core.testing import free_port
+from tests.orchestrator.conftest import FLASK  # the flask the polled runs work on, as the API tests enter it
 
 ROOT = Path(__file__).resolve().parents[2]
 TARGETS = ("/health", "GET /runs/{id}", "GET /runs/{id} + If-None-Match")
 # The same views replayed by a bare ASGI app on the same server (bench.orchestrator.http_floor): the server's floor.
 FLOOR_TARGETS = ("replayed view", "replayed view + If-None-Match")
-# The flask the polled runs work on, entered by hand (PUT /inventory/flask_1).
-FLASK = {
-    "kind": "flask",
-    "container": "Cell_Flask_160mL",
-    "location": "incubator_shelf_1",
-    "contents": "cells",
-    "volume_ml": 50.0,
-    "capped": True,
-}
 LOADS = {
     "wrk": "wrk (one thread, one keep-alive connection per client)",
     "python": "this process's asyncio client (one keep-alive connection per client)",

@@ -22,9 +22,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-from bench.orchestrator.bench_get_run_latency import FLASK
 from bench.results import write_markdown
 from labpour.core.provenance import machine
+from tests.orchestrator.conftest import FLASK
 
 ROOT = Path(__file__).resolve().parents[2]
 

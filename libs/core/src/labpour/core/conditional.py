@@ -47,6 +47,8 @@ def none_match(if_none_match: str | None, etag: str) -> bool:
     or is ``*``: the client's copy is current."""
     if not if_none_match:
         return False
+    if if_none_match == etag:  # the usual poll: the one tag it was sent, as sent
+        return True
     if if_none_match.strip() == "*":
         return True
     bare = etag.removeprefix("W/")
@@ -160,7 +162,7 @@ class ConditionalGets:
         except Exception:
             log.exception("conditional GET lookup failed; the route answers", extra={"path": path})
             return False
-        if etag is None or (if_none_match != etag and not none_match(if_none_match, etag)):
+        if etag is None or not none_match(if_none_match, etag):
             return False
         request_id = request_id_of(presented_id)
         token = request_id_var.set(request_id)

@@ -55,7 +55,7 @@ def request_id_header(request_id: str) -> tuple[bytes, bytes]:
 def record_request(metrics: ServiceMetrics, route: str, method: str, path: str, status: int, elapsed: float) -> None:
     """Count and time one request under its route template; log one line for it (not for /health, /metrics)."""
     metrics.requests.record(route, method, status, elapsed)
-    # Checked first: the line's fields cost more to build than the check, and most deployments log at INFO or above.
+    # Checked first: where INFO is off, building the line's fields would cost more than recording the request.
     if route not in ("/health", "/metrics") and log.isEnabledFor(logging.INFO):
         log.info("request", extra={"method": method, "path": path, "status": status, "duration_ms": round(elapsed * 1000, 2)})
 
