@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import math
+import multiprocessing.util
+import shutil
 import tempfile
 import threading
 import time
@@ -62,6 +65,10 @@ def _mi() -> Any:
         mitsuba.set_variant("scalar_rgb")
         _mitsuba = mitsuba
         _mesh_dir = Path(tempfile.mkdtemp(prefix="labpour-render-"))
+        # Mitsuba reads the meshes at every scene load, so they live as long as the process; a pool
+        # worker exits without atexit, hence the multiprocessing finaliser as well.
+        atexit.register(shutil.rmtree, _mesh_dir, ignore_errors=True)
+        multiprocessing.util.Finalize(None, shutil.rmtree, args=(_mesh_dir,), kwargs={"ignore_errors": True}, exitpriority=0)
     return _mitsuba
 
 

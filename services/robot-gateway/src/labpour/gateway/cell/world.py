@@ -38,10 +38,11 @@ class CellWorld:
         self.rng = np.random.default_rng(seed)
         self.seed = seed
         self.client = pb.connect(pb.DIRECT)
-        self._urdf_dir = tempfile.TemporaryDirectory(prefix="labpour-urdf-")
-        urdf_path = Path(self._urdf_dir.name) / "ur5e.urdf"
-        urdf_path.write_text(robot.kin.urdf)
-        self.robot_body = pb.loadURDF(str(urdf_path), useFixedBase=True, physicsClientId=self.client)
+        # PyBullet reads the file once; the directory goes at once, so a killed process leaves nothing.
+        with tempfile.TemporaryDirectory(prefix="labpour-urdf-") as urdf_dir:
+            urdf_path = Path(urdf_dir) / "ur5e.urdf"
+            urdf_path.write_text(robot.kin.urdf)
+            self.robot_body = pb.loadURDF(str(urdf_path), useFixedBase=True, physicsClientId=self.client)
         self.link_index: dict[str, int] = {}
         self.arm_joints: list[int] = []
         for j in range(pb.getNumJoints(self.robot_body, physicsClientId=self.client)):
@@ -199,4 +200,3 @@ class CellWorld:
     def close(self) -> None:
         with contextlib.suppress(pb.error):
             pb.disconnect(physicsClientId=self.client)
-        self._urdf_dir.cleanup()
