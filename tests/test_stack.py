@@ -14,7 +14,9 @@ from labpour.core.stack import Stack, StackError
 def test_stack_up_serves_the_kit_endpoints(live_stack: Stack):
     for name in live_stack.config.services:
         url = live_stack.config.url(name)
-        assert httpx.get(f"{url}/health").json()["service"] == name
+        health = httpx.get(f"{url}/health")
+        assert health.json()["service"] == name
+        assert "server" not in health.headers  # a reply does not name the server software
         assert httpx.get(f"{url}/ready").status_code == 200
         assert "labpour_http_requests_total" in httpx.get(f"{url}/metrics").text
         schema = httpx.get(f"{url}/openapi.json").json()

@@ -2,7 +2,7 @@
 
 ``python -m bench.orchestrator.http_floor PORT ANSWERS_JSON`` serves each recorded path with its recorded
 headers and body (status 200) and answers an ``If-None-Match`` that names the recorded ETag with 304 and no
-body, through uvicorn with the arguments ``labpour.core.serve`` gives a service. No routing, validation,
+body, through uvicorn with the options ``labpour.core.serve`` gives a service. No routing, validation,
 middleware or encoding runs, so its requests per second bound what any application code on this server can
 reach, and its 304-to-200 ratio is the most a conditional GET can gain over a full one of the same bytes.
 
@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import uvicorn
+
+from labpour.core.serve import GRACEFUL_SHUTDOWN_S, UVICORN_OPTIONS
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -56,7 +58,8 @@ def replay_app(answers: dict[str, dict[str, Any]]) -> Callable[..., Awaitable[No
 
 def main() -> None:
     port, answers = int(sys.argv[1]), json.loads(Path(sys.argv[2]).read_text())
-    uvicorn.run(replay_app(answers), host="127.0.0.1", port=port, log_config=None, access_log=False, timeout_graceful_shutdown=5)
+    app = replay_app(answers)
+    uvicorn.run(app, host="127.0.0.1", port=port, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, **UVICORN_OPTIONS)
 
 
 if __name__ == "__main__":

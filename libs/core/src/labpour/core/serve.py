@@ -12,6 +12,12 @@ from fastapi import FastAPI
 
 from labpour.core.settings import ServiceSettings
 
+# How every service runs on uvicorn (also the tests' servers and the benchmarks' bare floor). The kit logs each
+# request itself. No proxy sits in front of a service, so X-Forwarded-* headers are not a client's address, and
+# a reply does not name the server software; both cost time on every request.
+UVICORN_OPTIONS: dict[str, Any] = {"log_config": None, "access_log": False, "proxy_headers": False, "server_header": False}
+GRACEFUL_SHUTDOWN_S = 5
+
 
 def freeze_after_startup(app: FastAPI) -> None:
     """Once the app's lifespan has started, move every object alive then out of the cyclic collector's reach.
@@ -36,4 +42,4 @@ def freeze_after_startup(app: FastAPI) -> None:
 def serve(factory: Callable[[], FastAPI], settings: ServiceSettings) -> None:
     app = factory()
     freeze_after_startup(app)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=False, timeout_graceful_shutdown=5)
+    uvicorn.run(app, host=settings.host, port=settings.port, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, **UVICORN_OPTIONS)
