@@ -10,10 +10,11 @@ reply's headers (method geometry), for view 1 alone and for all the views togeth
 them (method ``views``: their median). Side by side, view 1 without the pose (the paper's SDE + LVE with the
 vessel volume). Both services run on loopback ports, as deployed.
 
-``python -m bench.vision.bench_level_twin [--levels 10] [--seeds 5] [--views 4] [--save-views DIR]`` prints a table
-and writes ``bench/results/vision_level_twin.{md,json}`` (date, commit, machine); ``--save-views`` keeps every view's
-image, named by seed, vessel, fill and view, to look at the misreads, and beside it a JSON file of the reply's
-camera headers (pose, intrinsics, true volume) to read it again without the gateway.
+``python -m bench.vision.bench_level_twin [--levels 10] [--first-seed 0] [--seeds 5] [--views 4] [--save-views DIR]``
+prints a table and writes ``bench/results/vision_level_twin.{md,json}`` (date, commit, machine); ``--save-views``
+keeps every view's image, named by seed, vessel, fill and view, to look at the misreads, and beside it a JSON file
+of the reply's camera headers (pose, intrinsics, true volume) to read it again without the gateway. ``--first-seed``
+draws other scenes than the usual ones, to check on fresh scenes a choice made on those.
 """
 
 from __future__ import annotations
@@ -152,7 +153,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--levels", type=int, default=10)
     parser.add_argument(
-        "--seeds", type=int, default=5, help="gateway seeds 0, 1, ...: each is one scene per container (its bench, lamp, glass)"
+        "--seeds",
+        type=int,
+        default=5,
+        help="gateway seeds, from --first-seed: each is one scene per container (its bench, lamp, glass)",
+    )
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="the first gateway seed: scenes other than the usual ones, to check a choice"
     )
     parser.add_argument("--views", type=int, default=4, choices=range(1, 5), help="views per fill sent together (1-4)")
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -171,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     from labpour.vision.settings import VisionSettings
 
     rows: list[dict[str, Any]] = []
-    for seed in range(args.seeds):
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    for seed in seeds:
         with tempfile.TemporaryDirectory() as state:
             gateway = gateway_app(
                 GatewaySettings(
@@ -188,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows += views_of_one_scene(gw, vi, seed, args.levels, args.views, args.save_views)
     result: dict[str, Any] = {
         "levels": args.levels,
-        "seeds": args.seeds,
+        "seeds": list(seeds),
         "rows": rows,
         "summary": {
             vessel: {m: summary([r for r in rows if r["vessel"] == vessel], m) for m in METHODS} for vessel in OBJECTS.values()
@@ -197,15 +205,16 @@ def main(argv: list[str] | None = None) -> int:
     result["summary"]["all"] = {m: summary(rows, m) for m in METHODS}
     result["by_seed"] = {
         vessel: {
-            method: [summary([r for r in rows if (r["vessel"], r["seed"]) == (vessel, s)], method) for s in range(args.seeds)]
+            method: [summary([r for r in rows if (r["vessel"], r["seed"]) == (vessel, s)], method) for s in seeds]
             for method in ("geometry", "views")
         }
         for vessel in OBJECTS.values()
     }
     title = "The twin's camera through the vision service"
     lines = [
-        f"{args.levels} fills from 5 % to 95 % of capacity per container in each of {args.seeds} gateway seeds' scenes "
-        f"(`python -m bench.vision.bench_level_twin --levels {args.levels} --seeds {args.seeds} --views {args.views}`); "
+        f"{args.levels} fills from 5 % to 95 % of capacity per container in the scenes of gateway seeds {seeds[0]} to "
+        f"{seeds[-1]} (`python -m bench.vision.bench_level_twin --levels {args.levels} --first-seed {args.first_seed} "
+        f"--seeds {args.seeds} --views {args.views}`); "
         f"method `views`: views 1 to {args.views} in one request, as the orchestrator sends them.",
         "",
         "| container | method | answered | MAPE % | worst error mL | 90 % interval coverage | p50 ms over HTTP |",
@@ -219,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{fmt(s['worst_error_ml'], '{:.1f}')} | {fmt(s['coverage_90'], '{:.2f}')} | {s['p50_ms']:.0f} |"
             )
     lines += ["", "Scene by scene (MAPE % / worst error mL):", ""]
-    lines += ["| container | method | " + " | ".join(f"seed {seed}" for seed in range(args.seeds)) + " |"]
+    lines += ["| container | method | " + " | ".join(f"seed {seed}" for seed in seeds) + " |"]
     lines += ["|---|---|" + "---|" * args.seeds]
     for vessel, by_method in result["by_seed"].items():
         for method, per_seed in by_method.items():
