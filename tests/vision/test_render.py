@@ -85,6 +85,27 @@ def test_a_backdrop_evens_the_field_behind_the_wall_and_changes_nothing_else():
         render_container_view("Gibco_500mL", 300.0, backdrop="mirror", **kwargs)
 
 
+def test_a_checker_backdrop_is_a_printed_checkerboard_round_the_vessel():
+    """Dark and light squares of BACKDROP_SQUARE_M where the even mat is one grey: the field is patterned as
+    printed, and the vessel and liquid are drawn as without it."""
+    kwargs = {"seed": 0, "distance_m": 0.3, "width": 320, "height": 240, "spp": 4, "method": "raster", "elevation_deg": 45}
+    even = render_container_view("Gibco_500mL", 300.0, backdrop="grey", **kwargs)
+    checker = render_container_view("Gibco_500mL", 300.0, backdrop="checker", **kwargs)
+    assert (even.masks["liquid"] == checker.masks["liquid"]).all()
+    below = np.zeros_like(even.masks["vessel"])  # the mat in front of and beside the vessel
+    rows, cols = np.nonzero(even.masks["vessel"])
+    below[rows.max() + 5 : rows.max() + 45, max(cols.min() - 40, 0) : cols.max() + 40] = True
+    grey = lambda r: r.rgb.astype(float).mean(axis=2)[below]  # noqa: E731
+    dark, light = np.percentile(grey(checker), [10, 90])
+    assert dark < 0.5 * light  # two reflectances, 0.08 and 0.7 (0.37 apart in sRGB)
+    low, high = np.percentile(grey(even), [10, 90])
+    assert low > 0.7 * high  # one
+    # The squares' size: along a row of the mat the brightness changes sign about once per square.
+    row = checker.rgb.astype(float).mean(axis=2)[rows.max() + 20, max(cols.min() - 40, 0) : cols.max() + 40]
+    crossings = int(np.count_nonzero(np.diff(np.sign(row - row.mean()))))
+    assert crossings >= 10, crossings
+
+
 def test_a_folder_is_not_resumed_with_another_backdrop(tmp_path):
     cmd = [sys.executable, "-m", "labpour.vision.level.data", "--out", str(tmp_path), "--count", "2", "--seed", "9000"]
     cmd += ["--vessels", "Cell_Flask_160mL", "--width", "64", "--height", "48", "--spp", "1", "--workers", "1", "--no-progress"]

@@ -15,9 +15,10 @@ backdrop=None) -> RenderResult``
     ``look_at`` (a point in the container's frame) aims the camera there instead of near the opening;
     ``focal_px`` replaces the D415's focal length at this size (a crop of a larger sensor: the same
     pixels per millimetre as the full image, fewer pixels to render).
-    ``backdrop`` (``"grey"`` or ``"white"``, ``BACKDROP_REFLECTANCE``) puts a matte mat under the container
-    and a panel at its far edge from the camera, as at a level camera; it draws nothing from the seed, so the
-    rest of the scene (vessel, liquid, light, pose) is the seed's as without it.
+    ``backdrop`` (``"grey"``, ``"white"`` or ``"checker"``, ``BACKDROPS``) puts a matte mat under the container
+    and a panel at its far edge from the camera, as at a level camera (even, or a printed checkerboard); it
+    draws nothing from the seed, so the rest of the scene (vessel, liquid, light, pose) is the seed's as
+    without it.
     ``method="raster"`` is the cheap non-refractive compositor (first-hit shading of the same
     geometry) kept for comparison and previews.
 
@@ -46,10 +47,10 @@ from __future__ import annotations
 
 from labpour.render.camera import CameraPose, D415_INTRINSICS_640x480, Intrinsics
 from labpour.render.microscope import MicroscopeImage, render_microscope_image
-from labpour.render.scene import BACKDROP_REFLECTANCE, LIQUID_COLORS, RenderResult, render_container_view
+from labpour.render.scene import BACKDROPS, LIQUID_COLORS, RenderResult, render_container_view
 
 __all__ = [
-    "BACKDROP_REFLECTANCE",
+    "BACKDROPS",
     "LIQUID_COLORS",
     "CameraPose",
     "D415_INTRINSICS_640x480",

@@ -31,8 +31,12 @@ METHODS = ("pbr", "raster")
 # A mounted level camera sees the container against an even field, as level inspection does: a matte mat on the
 # bench around the holder and a panel standing at its far edge. Looking down at the wall, the line of sight
 # through the far wall ends on the mat, so the liquid line is seen against it, not against the clutter behind.
-BACKDROP_REFLECTANCE = {"white": 0.8, "grey": 0.3}  # grey: a mid-grey mat, which a bright lamp does not burn out
+# The reflectance of a backdrop's dark and light squares; equal for an even one. grey: a mid-grey mat, which a
+# bright lamp does not burn out. checker: a printed black-and-white checkerboard, whose edges a clear liquid
+# shifts and magnifies where the line of sight passes through it.
+BACKDROPS = {"white": (0.8, 0.8), "grey": (0.3, 0.3), "checker": (0.08, 0.7)}
 BACKDROP_HALF_SIZE_M = 0.25  # of the square mat centred on the container; the panel is as wide and half as high
+BACKDROP_SQUARE_M = 0.01  # the checkerboard's squares
 
 _mitsuba_lock = threading.Lock()  # Mitsuba's scalar variant is set process-wide; renders are serialised
 _mitsuba: Any = None
@@ -182,22 +186,40 @@ def _look_at(origin: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarr
     return matrix
 
 
-def _backdrop_shapes(mi: Any, foot: np.ndarray, azimuth: float, reflectance: float) -> dict[str, Any]:
+def _backdrop_bsdf(mi: Any, reflectances: tuple[float, float], width_m: float, height_m: float) -> dict[str, Any]:
+    dark, light = reflectances
+    if dark == light:
+        return {"type": "diffuse", "reflectance": {"type": "rgb", "value": [dark] * 3}}
+    # Mitsuba's checkerboard has two squares per unit of (u, v); a rectangle's (u, v) runs 0-1 across it.
+    per_unit = [width_m / (2 * BACKDROP_SQUARE_M), height_m / (2 * BACKDROP_SQUARE_M), 1.0]
+    texture = {
+        "type": "checkerboard",
+        "color0": {"type": "rgb", "value": [dark] * 3},
+        "color1": {"type": "rgb", "value": [light] * 3},
+        "to_uv": mi.ScalarTransform4f().scale(per_unit),
+    }
+    return {"type": "diffuse", "reflectance": texture}
+
+
+def _backdrop_shapes(mi: Any, foot: np.ndarray, azimuth: float, reflectances: tuple[float, float]) -> dict[str, Any]:
     """The mat under the container (``foot``: its axis on the table) and the panel at the mat's edge away from a
     camera at ``azimuth``."""
     half = BACKDROP_HALF_SIZE_M
-    bsdf = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [reflectance] * 3}}
     mat = np.eye(4)
     mat[:3, 3] = foot + np.array([0.0, 0.0, 1e-4])  # just above the table, so the two never fight for a pixel
     away = -np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
     centre = foot + half * away + np.array([0.0, 0.0, 0.5 * half])
     panel = _look_at(centre, centre - away, np.array([0.0, 0.0, 1.0]))
     return {
-        "mat": {"type": "rectangle", "to_world": mi.ScalarTransform4f(mat.tolist()).scale([half, half, 1.0]), "bsdf": bsdf},
+        "mat": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f(mat.tolist()).scale([half, half, 1.0]),
+            "bsdf": _backdrop_bsdf(mi, reflectances, 2 * half, 2 * half),
+        },
         "panel": {
             "type": "rectangle",
             "to_world": mi.ScalarTransform4f(panel.tolist()).scale([half, 0.5 * half, 1.0]),
-            "bsdf": bsdf,
+            "bsdf": _backdrop_bsdf(mi, reflectances, 2 * half, half),
         },
     }
 
@@ -291,8 +313,8 @@ def render_container_view(
     """Render one view; see the package docstring for the meaning of every argument."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
-    if backdrop is not None and backdrop not in BACKDROP_REFLECTANCE:
-        raise ValueError(f"backdrop must be one of {sorted(BACKDROP_REFLECTANCE)} or None, not {backdrop!r}")
+    if backdrop is not None and backdrop not in BACKDROPS:
+        raise ValueError(f"backdrop must be one of {sorted(BACKDROPS)} or None, not {backdrop!r}")
     if liquid_color is not None and liquid_color not in LIQUID_COLORS:
         raise ValueError(f"liquid_color must be one of {sorted(LIQUID_COLORS)}, not {liquid_color!r}")
     if width < 8 or height < 8 or spp < 1:
@@ -393,7 +415,7 @@ def render_container_view(
         masks = {key: value > 0 for key, value in depths.items()}
         surroundings: dict[str, Any] = {"table": table}
         if backdrop is not None:  # it draws nothing from the seed: the rest of the scene is the same without it
-            surroundings.update(_backdrop_shapes(mi, world(np.zeros(3)), azimuth, BACKDROP_REFLECTANCE[backdrop]))
+            surroundings.update(_backdrop_shapes(mi, world(np.zeros(3)), azimuth, BACKDROPS[backdrop]))
         sensor_depth = _depth_of(mi, gt_sensor, surroundings, norms)
 
         env_radiance = (rng.uniform(0.15, 0.8) * rng.uniform(0.8, 1.0, 3)).tolist()

@@ -270,7 +270,7 @@ def generate(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from labpour.render import BACKDROP_REFLECTANCE
+    from labpour.render import BACKDROPS
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("var/vision/level"))
@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--backdrop",
         default=None,
-        choices=sorted(BACKDROP_REFLECTANCE),
+        choices=sorted(BACKDROPS),
         help="an even mat and panel around the container, as at the cell's level camera (default: the seed's clutter)",
     )
     parser.add_argument(
