@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import atexit
 import math
 import multiprocessing.util
 import shutil
@@ -69,9 +68,9 @@ def _mi() -> Any:
         mitsuba.set_variant("scalar_rgb")
         _mitsuba = mitsuba
         _mesh_dir = Path(tempfile.mkdtemp(prefix="labpour-render-"))
-        # Mitsuba reads the meshes at every scene load, so they live as long as the process; a pool
-        # worker exits without atexit, hence the multiprocessing finaliser as well.
-        atexit.register(shutil.rmtree, _mesh_dir, ignore_errors=True)
+        # Mitsuba reads the meshes at every scene load, so they live as long as the process. A multiprocessing
+        # finaliser runs at the exit of the main process (multiprocessing's own atexit hook) and of a pool
+        # worker, which skips atexit.
         multiprocessing.util.Finalize(None, shutil.rmtree, args=(_mesh_dir,), kwargs={"ignore_errors": True}, exitpriority=0)
     return _mitsuba
 

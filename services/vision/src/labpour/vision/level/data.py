@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         "--backdrop",
         default=None,
         choices=sorted(BACKDROPS),
-        help="an even mat and panel around the container, as at the cell's level camera (default: the seed's clutter)",
+        help="a mat and panel around the container, even or a checkerboard, as at a level camera (default: the seed's clutter)",
     )
     parser.add_argument(
         "--method",
